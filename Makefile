@@ -1,0 +1,27 @@
+# Two commands set everything up on a fresh machine: `make demo` (the main job) and `make test`.
+# Both create or reuse the virtual environment in $(VENV).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.zole-installed
+
+.PHONY: demo test bench venv clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt setup.py
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-build-isolation --no-deps -e .
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+demo: $(STAMP)
+	$(PY) tools/demo.py
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_layers.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

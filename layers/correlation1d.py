@@ -1,0 +1,324 @@
+"""Correlation1D: Caffe's horizontal correlation layer of DispNetC (Mayer et al., CVPR 2016).
+
+Blobs (Caffe ``correlation_layer1d``; zero padding in width only)::
+
+    bottom[0] left   B x C x H x W
+    bottom[1] right  B x C x H x W
+    top[0]    out    B x (2R + 1) x H' x W',   R = max_displacement // stride_2
+
+    kernel_radius  kr = (kernel_size - 1) // 2
+    W' = ceil((W + 2 pad - 2 (max_displacement + kr)) / stride_1)
+    H' = ceil((H - 2 kr) / stride_1)
+
+Forward, with ``Lp``/``Rp`` the inputs zero-padded by ``pad`` in width, the output pixel
+``(y, x)`` reading the k x k patch whose top-left corner is ``(y1, x1) = (y stride_1,
+x stride_1 + max_displacement)`` in padded coordinates, and ``s_c = (c - R) stride_2``::
+
+    out[c, y, x] = 1 / (k^2 C) * sum_{ch, j < k, i < k} Lp[ch, y1 + j, x1 + i] * Rp[ch, y1 + j, x1 + i + s_c]
+
+Channel ``R`` is zero shift; channel 0 compares left x with right x - max_displacement.
+
+Gradients (``g`` the incoming gradient, ``P_s`` the k = 1 product map of shift ``s``)::
+
+    dL[ch, y, x] = 1 / (k^2 C) * sum_c sum_{patches covering (y, x)} g[c, ...] * Rp[ch, y, x + s_c]
+    dR[ch, y, x] = 1 / (k^2 C) * sum_c sum_{patches covering (y, x - s_c)} g[c, ...] * Lp[ch, y, x - s_c]
+
+The fast formulation computes, per image row, one matrix product of the left features
+against a window of the right features and reads the band of the 2R + 1 wanted shifts out of
+it with a reshape ("skew"), so the layer is a few large standard ops (MatMul, Pad, Reshape,
+Slice) in PyTorch and in ONNX rather than 81 slice/multiply/reduce chains. The backward
+writes the incoming gradient back into the band of a zero matrix with the inverse skew and
+uses two more matrix products. ``correlation1d_reference`` is the plain loop over
+displacements that the tests compare against.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["Correlation1D", "correlation1d", "correlation1d_reference", "Correlation1DFunction"]
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """Index bookkeeping shared by forward, backward and reference."""
+
+    pad: int
+    kernel_size: int
+    max_displacement: int
+    stride_1: int
+    stride_2: int
+    height: int
+    width: int
+
+    @property
+    def kernel_radius(self) -> int:
+        return (self.kernel_size - 1) // 2
+
+    @property
+    def grid_radius(self) -> int:  # R, Caffe's neighborhood_grid_radius
+        return self.max_displacement // self.stride_2
+
+    @property
+    def channels_out(self) -> int:
+        return 2 * self.grid_radius + 1
+
+    @property
+    def reach(self) -> int:  # D: the largest shift actually used, R * stride_2
+        return self.grid_radius * self.stride_2
+
+    @property
+    def out_height(self) -> int:
+        return -(-(self.height - 2 * self.kernel_radius) // self.stride_1)
+
+    @property
+    def out_width(self) -> int:
+        span = self.width + 2 * self.pad - 2 * (self.max_displacement + self.kernel_radius)
+        return -(-span // self.stride_1)
+
+    @property
+    def left_columns(self) -> int:
+        """Number of padded left columns the patches read: (W' - 1) stride_1 + k."""
+        return (self.out_width - 1) * self.stride_1 + self.kernel_size
+
+    @property
+    def left_start(self) -> int:
+        """First padded left column read (Caffe's x1 of output 0)."""
+        return self.max_displacement
+
+
+def _geometry(left: torch.Tensor, right: torch.Tensor, pad: int, kernel_size: int,
+              max_displacement: int, stride_1: int, stride_2: int) -> _Geometry:
+    if left.dim() != 4 or right.dim() != 4:
+        raise ValueError(f"Correlation1D expects two B x C x H x W blobs, got {tuple(left.shape)} "
+                         f"and {tuple(right.shape)}")
+    if left.shape != right.shape:
+        raise ValueError(f"Correlation1D inputs must have the same dimension, got {tuple(left.shape)} "
+                         f"and {tuple(right.shape)}")
+    if left.dtype != right.dtype or left.device != right.device:
+        raise ValueError(f"Correlation1D inputs must share dtype and device, got {left.dtype}/{left.device} "
+                         f"and {right.dtype}/{right.device}")
+    if kernel_size < 1 or kernel_size % 2 == 0:
+        raise ValueError(f"Correlation1D kernel_size must be odd and >= 1, got {kernel_size}")
+    if stride_1 < 1 or stride_2 < 1 or pad < 0 or max_displacement < 0:
+        raise ValueError(f"Correlation1D needs stride_1, stride_2 >= 1 and pad, max_displacement >= 0, got "
+                         f"stride_1={stride_1} stride_2={stride_2} pad={pad} max_displacement={max_displacement}")
+    geo = _Geometry(pad, kernel_size, max_displacement, stride_1, stride_2,
+                    int(left.shape[2]), int(left.shape[3]))
+    if geo.out_width < 1 or geo.out_height < 1:
+        raise ValueError(f"Correlation1D output would be empty for input {tuple(left.shape)} with pad={pad}, "
+                         f"kernel_size={kernel_size}, max_displacement={max_displacement}")
+    return geo
+
+
+def _exporting() -> bool:
+    """True while tracing for ONNX / torch.export, where only the skew formulation is used."""
+    return torch.onnx.is_in_onnx_export() or torch.jit.is_tracing() or torch.compiler.is_compiling()
+
+
+def _columns(x: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+    """Columns [start, stop) of x in unpadded coordinates, zeros outside [0, W) (Caffe's padding)."""
+    w = x.shape[-1]
+    before, after = max(0, -start), max(0, stop - w)
+    x = x[..., max(0, start):min(w, stop)]
+    return F.pad(x, (before, after)) if before or after else x
+
+
+def _padded_pair(left: torch.Tensor, right: torch.Tensor, geo: _Geometry):
+    """The n left columns the patches read and the n + 2D right columns any shift reaches,
+    zero-padded as Caffe pads (views, no copy, where no padding column is needed)."""
+    x0, d, n = geo.left_start - geo.pad, geo.reach, geo.left_columns
+    return _columns(left, x0, x0 + n), _columns(right, x0 - d, x0 + n + d)
+
+
+# Eager path: per image and per block of _BLOCK left columns, one batched matrix product over
+# the rows against the right window the block can reach (_BLOCK + 2D columns instead of
+# n + 2D: half the multiply-adds of the DispNetC case). The operands are strided views of the
+# blobs that BLAS takes as they are, and the band is read with a strided view, so the only
+# copies are the padding of the right blob and the output itself.
+_BLOCK = 64
+
+
+def _skew_band(m: torch.Tensor, width: int) -> torch.Tensor:
+    """band[N, i, t] = m[N, i, i + t] for t < width, by the skew reshape (export path).
+
+    m is N x n x (n + width - 1). Flattening and padding each row to length n + width makes
+    element (i, i + t) land in column t: Pad, Reshape and Slice only.
+    """
+    n_rows, n, cols = m.shape
+    flat = F.pad(m.reshape(n_rows, n * cols), (0, n))
+    return flat.reshape(n_rows, n, cols + 1)[:, :, :width]
+
+
+def _band_view(m: torch.Tensor, width: int) -> torch.Tensor:
+    """The same band as a strided view of a contiguous m (eager path)."""
+    n_rows, n, cols = m.shape
+    return m.as_strided((n_rows, n, width), (n * cols, cols + 1, 1), m.storage_offset())
+
+
+def _unit_correlation(left: torch.Tensor, right: torch.Tensor, geo: _Geometry) -> torch.Tensor:
+    """k = 1 products of every used shift, B x (2R+1) x H x n over the n read left columns,
+    normalised by C (the 1/k^2 follows in the box filter)."""
+    lp, rp = _padded_pair(left, right, geo)
+    b, c, h, n = lp.shape
+    d = geo.reach
+    if _exporting():
+        # One product per row of the whole n x (n + 2D) matrix, then the skew: a few large ops.
+        lrows = lp.permute(0, 2, 3, 1).reshape(b * h, n, c)
+        rrows = rp.permute(0, 2, 1, 3).reshape(b * h, c, n + 2 * d)
+        band = _skew_band(torch.matmul(lrows, rrows), 2 * d + 1)[:, :, :: geo.stride_2]
+        return band.reshape(b, h, n, geo.channels_out).permute(0, 3, 1, 2) / c
+    out = lp.new_empty(b, 2 * d + 1, h, n)
+    for i in range(b):
+        rows_l = lp[i].permute(1, 2, 0)  # H x n x C
+        rows_r = rp[i].permute(1, 0, 2)  # H x C x (n + 2D)
+        for j in range(0, n, _BLOCK):
+            e = min(n, j + _BLOCK)
+            m = torch.bmm(rows_l[:, j:e], rows_r[:, :, j:e + 2 * d])  # H x w x (w + 2D)
+            out[i, :, :, j:e].copy_(_band_view(m, 2 * d + 1).permute(2, 0, 1))
+    if geo.stride_2 > 1:
+        out = out[:, :: geo.stride_2]
+    return out / c
+
+
+def _box(products: torch.Tensor, geo: _Geometry) -> torch.Tensor:
+    """Mean over the k x k patch and stride_1 subsampling."""
+    k, s = geo.kernel_size, geo.stride_1
+    if k > 1:
+        return F.avg_pool2d(products, k, s)
+    if s > 1:
+        return products[:, :, ::s, ::s]
+    return products
+
+
+def correlation1d(left: torch.Tensor, right: torch.Tensor, pad: int = 40, kernel_size: int = 1,
+                  max_displacement: int = 40, stride_1: int = 1, stride_2: int = 1) -> torch.Tensor:
+    """Functional forward of Correlation1D (no autograd Function: used for export and inference)."""
+    geo = _geometry(left, right, pad, kernel_size, max_displacement, stride_1, stride_2)
+    out = _box(_unit_correlation(left, right, geo), geo)
+    return out.contiguous()
+
+
+class Correlation1DFunction(torch.autograd.Function):
+    """Correlation1D with the backward written out (three matrix products in all)."""
+
+    @staticmethod
+    def forward(ctx, left, right, pad, kernel_size, max_displacement, stride_1, stride_2):
+        geo = _geometry(left, right, pad, kernel_size, max_displacement, stride_1, stride_2)
+        ctx.geo = geo
+        ctx.save_for_backward(left, right)
+        return _box(_unit_correlation(left, right, geo), geo).contiguous()
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        left, right = ctx.saved_tensors
+        geo: _Geometry = ctx.geo
+        b, c, h, w = left.shape
+        k, s, d, n = geo.kernel_size, geo.stride_1, geo.reach, geo.left_columns
+        grad_out = grad_out.contiguous()
+
+        # Back through the box filter: every product map pixel receives the gradient of each
+        # output whose patch covers it, times 1/k^2 (transpose of avg_pool2d / subsampling).
+        hp = (geo.out_height - 1) * s + k
+        if k > 1 or s > 1:
+            co = geo.channels_out
+            ones = grad_out.new_full((co, 1, k, k), 1.0 / (k * k))
+            grad_prod = F.conv_transpose2d(grad_out, ones, stride=s, groups=co)
+        else:
+            grad_prod = grad_out
+        if hp < h:  # rows below the last patch get no gradient
+            grad_prod = F.pad(grad_prod, (0, 0, 0, h - hp))
+
+        # Back through the products, block by block as in the forward: the band of the
+        # incoming gradient is written into a zero H x w x (w + 2D) matrix G (the transpose of
+        # reading it), then dL = G R^T and dR = L G, the overlapping right windows accumulating.
+        lp, rp = _padded_pair(left, right, geo)
+        grad_prod = grad_prod / c
+        if geo.stride_2 > 1:
+            full = grad_prod.new_zeros(b, 2 * d + 1, h, n)
+            full[:, :: geo.stride_2] = grad_prod
+            grad_prod = full
+        grad_lp = torch.empty_like(lp)
+        grad_rp = torch.zeros_like(rp)
+        for i in range(b):
+            rows_l = lp[i].permute(1, 0, 2)  # H x C x n
+            rows_r = rp[i].permute(1, 0, 2)  # H x C x (n + 2D)
+            for j in range(0, n, _BLOCK):
+                e = min(n, j + _BLOCK)
+                w_ = e - j
+                g = grad_prod.new_zeros(h, w_, w_ + 2 * d)
+                _band_view(g, 2 * d + 1).copy_(grad_prod[i, :, :, j:e].permute(1, 2, 0))
+                window = rows_r[:, :, j:e + 2 * d]
+                grad_lp[i].permute(1, 0, 2)[:, :, j:e].copy_(torch.bmm(window, g.transpose(1, 2)))
+                grad_rp[i].permute(1, 0, 2)[:, :, j:e + 2 * d].add_(torch.bmm(rows_l[:, :, j:e], g))
+        x0 = geo.left_start - geo.pad
+        return (_uncolumns(grad_lp, w, x0), _uncolumns(grad_rp, w, x0 - d),
+                None, None, None, None, None)
+
+
+def _uncolumns(grad: torch.Tensor, w: int, start: int) -> torch.Tensor:
+    """Transpose of ``_columns``: gradients of columns [start, start + n) back onto the W
+    columns of the blob, dropping those of the zero padding."""
+    n = grad.shape[-1]
+    lo, hi = max(0, start), min(w, start + n)
+    grad = grad[..., lo - start: hi - start]
+    return F.pad(grad, (lo, w - hi)).contiguous()
+
+
+def correlation1d_reference(left: torch.Tensor, right: torch.Tensor, pad: int = 40, kernel_size: int = 1,
+                            max_displacement: int = 40, stride_1: int = 1, stride_2: int = 1) -> torch.Tensor:
+    """Slow, obviously-correct Correlation1D: a loop over displacements and patch offsets,
+    written straight from Caffe's kernel (padded coordinates, patch top-left at x1, y1)."""
+    geo = _geometry(left, right, pad, kernel_size, max_displacement, stride_1, stride_2)
+    b, c, h, w = left.shape
+    lp = F.pad(left, (pad, pad))
+    rp = F.pad(right, (pad, pad))
+    ho, wo, k = geo.out_height, geo.out_width, kernel_size
+    out = left.new_zeros(b, geo.channels_out, ho, wo)
+    for ch_out in range(geo.channels_out):
+        shift = (ch_out - geo.grid_radius) * stride_2
+        acc = left.new_zeros(b, ho, wo)
+        for j in range(k):
+            for i in range(k):
+                ys = slice(j, j + (ho - 1) * stride_1 + 1, stride_1)
+                x1 = max_displacement + i
+                xs_l = slice(x1, x1 + (wo - 1) * stride_1 + 1, stride_1)
+                xs_r = slice(x1 + shift, x1 + shift + (wo - 1) * stride_1 + 1, stride_1)
+                acc = acc + (lp[:, :, ys, xs_l] * rp[:, :, ys, xs_r]).sum(1)
+        out[:, ch_out] = acc / (k * k * c)
+    return out
+
+
+class Correlation1D(nn.Module):
+    """Caffe ``Correlation1D`` layer; parameters keep their prototxt names.
+
+    DispNetC's ``corr`` uses pad 40, kernel_size 1, max_displacement 40, stride_1 1, stride_2 1,
+    giving 81 channels at conv2's resolution (1/4 of the input).
+    """
+
+    def __init__(self, pad: int = 40, kernel_size: int = 1, max_displacement: int = 40,
+                 stride_1: int = 1, stride_2: int = 1):
+        super().__init__()
+        self.pad = pad
+        self.kernel_size = kernel_size
+        self.max_displacement = max_displacement
+        self.stride_1 = stride_1
+        self.stride_2 = stride_2
+
+    @property
+    def out_channels(self) -> int:
+        return 2 * (self.max_displacement // self.stride_2) + 1
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        args = (self.pad, self.kernel_size, self.max_displacement, self.stride_1, self.stride_2)
+        if torch.onnx.is_in_onnx_export() or not torch.is_grad_enabled() or not (
+                left.requires_grad or right.requires_grad):
+            return correlation1d(left, right, *args)
+        return Correlation1DFunction.apply(left, right, *args)
+
+    def extra_repr(self) -> str:
+        return (f"pad={self.pad}, kernel_size={self.kernel_size}, max_displacement={self.max_displacement}, "
+                f"stride_1={self.stride_1}, stride_2={self.stride_2}")

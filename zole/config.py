@@ -1,0 +1,66 @@
+"""Every hyper-parameter of the Caffe recipe and of the paper, defined once.
+
+Tools derive their command-line flags from these dataclasses and tests check the
+reference prototxts in ``prototxt_ref/`` against them, so code and reference cannot drift.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Tuple
+
+# Multi-scale L1 of DispNetC's train.prototxt: loss6 .. loss1 (predict_flow6 .. predict_flow1).
+DISPNET_LOSS_WEIGHTS: Tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 1.0)
+
+
+@dataclass
+class AdamConfig:
+    """Caffe's Adam solver as in DispNetC's solver.prototxt (momentum = beta1, momentum2 = beta2,
+    delta = eps, weight_decay applied as L2 on the blobs whose decay_mult is 1)."""
+
+    lr: float = 1e-4
+    beta1: float = 0.9
+    beta2: float = 0.999
+    eps: float = 1e-4
+    weight_decay: float = 4e-4
+
+
+@dataclass
+class PretrainConfig:
+    """Supervised DispNetC training on synthetic data (Mayer et al., CVPR 2016)."""
+
+    batch_size: int = 4
+    crop: Tuple[int, int] = (384, 768)  # height, width of the training crops
+    iterations: int = 1_200_000
+    lr_steps: Tuple[int, ...] = (200_000, 350_000, 500_000, 650_000, 800_000)
+    lr_gamma: float = 0.5
+    loss_weights: Tuple[float, ...] = DISPNET_LOSS_WEIGHTS
+    solver: AdamConfig = field(default_factory=AdamConfig)
+
+
+@dataclass
+class GraphConfig:
+    """GraphLaplacianLayer parameters (paper, Section 4.2)."""
+
+    patch_size: int = 20
+    alpha: float = 0.2
+    w_left: float = 0.3
+    w_curr: float = 1.0
+    w_fine: float = 0.8
+    min_degree: int = 4
+
+
+@dataclass
+class ZoleConfig:
+    """Algorithm 1 of the paper with its published values (Section 5.1)."""
+
+    mode: str = "zole"  # zole | zole-s | dispnetc-80
+    iterations: int = 10_000
+    batch_size: int = 6
+    zoom: float = 1.5
+    crop: Tuple[int, int] = (640, 640)
+    val_every: int = 500
+    graph_weight: float = 1.5
+    synthetic_weight: float = 1.2
+    target_weight: float = 1.0
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))
