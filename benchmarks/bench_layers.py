@@ -1,6 +1,6 @@
 """Forward and forward+backward times of the Caffe-style layers, their naive references and yardsticks.
 
-    .venv/bin/python benchmarks/bench_layers.py [--repeats 5] [--quick] [--device cpu]
+    .venv/bin/python benchmarks/bench_layers.py [--repeats 5] [--quick] [--device cpu] [--threads 1]
 
 Prints one plain-text table: per layer and implementation the median over ``--repeats`` runs
 (after one warm-up) of the forward alone and of forward + backward, in milliseconds. Naive
@@ -36,7 +36,8 @@ CORRELATION_CHANNELS = 128
 CORRELATION_INPUT = 768
 # predict_flow1 .. predict_flow6 are at 1/2 .. 1/64 of the input, one loss each.
 LOSS_FACTORS = tuple(2 ** (level + 1) for level in range(len(DISPNET_LOSS_WEIGHTS)))
-# Side of the ground truth the (slow, per-pixel loop) Downsample reference runs at.
+# Side of the ground truth the (slow, per-pixel loop) Downsample reference runs at; 64 is the
+# smallest that still has a 1/64 scale.
 DOWNSAMPLE_REFERENCE_SIDE = 64
 
 
@@ -190,7 +191,7 @@ def bench_downsample(repeats: int, quick: bool, device: torch.device) -> List[Ro
                     _ms(_six_scales(fast, gt), repeats), None, "forward only"))
     # The reference loops over output pixels in Python: a smaller ground truth, one run; the fast
     # path at the same size gives the ratio.
-    side = min(DOWNSAMPLE_REFERENCE_SIDE, height) // (2 if quick else 1)
+    side = min(DOWNSAMPLE_REFERENCE_SIDE, height)
     small = gt[:, :, :side, :side].contiguous()
     rows.append(Row("Downsample", "fast, six scales", _shape(small), repeats,
                     _ms(_six_scales(fast, small), repeats), None, "size of the reference row"))
@@ -215,7 +216,7 @@ def bench_neg_relu(repeats: int, quick: bool, device: torch.device) -> List[Row]
         Row("NegReLU", "fast", _shape(x), repeats, _ms(forward, repeats),
             _ms(_backward(lambda: layer(xg), [xg], upstream), repeats)),
         Row("NegReLU", "functional (autograd)", _shape(x), repeats, _ms(lambda: neg_relu(x), repeats),
-            _ms(_backward(lambda: neg_relu(xg), [xg], upstream), repeats), "torch.where"),
+            _ms(_backward(lambda: neg_relu(xg), [xg], upstream), repeats), "plain ops"),
         Row("clamp(max=0) (yardstick)", "torch", _shape(x), repeats, _ms(lambda: x.clamp(max=0), repeats),
             _ms(_backward(lambda: xg.clamp(max=0), [xg], upstream), repeats)),
     ]
@@ -246,9 +247,12 @@ def main():
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per figure (median; default 5)")
     parser.add_argument("--quick", action="store_true", help="smaller sizes: a smoke run")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="CPU threads for torch (default 1: per-core figures, steadier on a shared machine)")
     args = parser.parse_args()
-    if args.repeats < 1:
-        parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.repeats < 1 or args.threads < 1:
+        parser.error(f"--repeats and --threads must be >= 1, got {args.repeats} and {args.threads}")
+    torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"median of {args.repeats} runs{' (quick sizes)' if args.quick else ''}\n")

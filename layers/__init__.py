@@ -6,6 +6,7 @@ the Caffe parameters under their Caffe names.
 """
 from .correlation1d import Correlation1D, correlation1d, correlation1d_reference
 from .downsample import Downsample, downsample, downsample_reference
+from .graph_laplacian import GraphLaplacianLayer, graph_laplacian_loss, graph_laplacian_reference
 from .neg_relu import NegReLU, neg_relu
 from .weighted_l1_loss import WeightedL1Loss, weighted_l1_loss, weighted_l1_loss_reference
 
@@ -21,4 +22,7 @@ __all__ = [
     "downsample_reference",
     "NegReLU",
     "neg_relu",
+    "GraphLaplacianLayer",
+    "graph_laplacian_loss",
+    "graph_laplacian_reference",
 ]

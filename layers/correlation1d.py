@@ -159,10 +159,10 @@ def _band_view(m: torch.Tensor, width: int) -> torch.Tensor:
     return m.as_strided((n_rows, n, width), (n * cols, cols + 1, 1), m.storage_offset())
 
 
-def _unit_correlation(left: torch.Tensor, right: torch.Tensor, geo: _Geometry) -> torch.Tensor:
-    """k = 1 products of every used shift, B x (2R+1) x H x n over the n read left columns,
-    normalised by C (the 1/k^2 follows in the box filter)."""
-    lp, rp = _padded_pair(left, right, geo)
+def _unit_correlation(lp: torch.Tensor, rp: torch.Tensor, geo: _Geometry) -> torch.Tensor:
+    """k = 1 products of every used shift, B x (2R+1) x H x n over the n read left columns
+    ``lp`` against the right columns ``rp`` (``_padded_pair``), normalised by C (the 1/k^2
+    follows in the box filter)."""
     b, c, h, n = lp.shape
     d = geo.reach
     if _exporting():
@@ -178,10 +178,8 @@ def _unit_correlation(left: torch.Tensor, right: torch.Tensor, geo: _Geometry) -
         for j in range(0, n, _BLOCK):
             e = min(n, j + _BLOCK)
             m = torch.bmm(rows_l[:, j:e], rows_r[:, :, j:e + 2 * d])  # H x w x (w + 2D)
-            out[i, :, :, j:e].copy_(_band_view(m, 2 * d + 1).permute(2, 0, 1))
-    if geo.stride_2 > 1:
-        out = out[:, :: geo.stride_2]
-    return out / c
+            torch.mul(_band_view(m, 2 * d + 1).permute(2, 0, 1), 1.0 / c, out=out[i, :, :, j:e])
+    return out[:, :: geo.stride_2] if geo.stride_2 > 1 else out
 
 
 def _box(products: torch.Tensor, geo: _Geometry) -> torch.Tensor:
@@ -198,7 +196,7 @@ def correlation1d(left: torch.Tensor, right: torch.Tensor, pad: int = 40, kernel
                   max_displacement: int = 40, stride_1: int = 1, stride_2: int = 1) -> torch.Tensor:
     """Functional forward of Correlation1D (no autograd Function: used for export and inference)."""
     geo = _geometry(left, right, pad, kernel_size, max_displacement, stride_1, stride_2)
-    out = _box(_unit_correlation(left, right, geo), geo)
+    out = _box(_unit_correlation(*_padded_pair(left, right, geo), geo), geo)
     return out.contiguous()
 
 
@@ -208,16 +206,17 @@ class Correlation1DFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, left, right, pad, kernel_size, max_displacement, stride_1, stride_2):
         geo = _geometry(left, right, pad, kernel_size, max_displacement, stride_1, stride_2)
-        ctx.geo = geo
-        ctx.save_for_backward(left, right)
-        return _box(_unit_correlation(left, right, geo), geo).contiguous()
+        lp, rp = _padded_pair(left, right, geo)
+        ctx.geo, ctx.input_width = geo, left.shape[-1]
+        ctx.save_for_backward(lp, rp)  # the padded right blob is kept, not rebuilt
+        return _box(_unit_correlation(lp, rp, geo), geo).contiguous()
 
     @staticmethod
     def backward(ctx, grad_out):
-        left, right = ctx.saved_tensors
+        lp, rp = ctx.saved_tensors
         geo: _Geometry = ctx.geo
-        b, c, h, w = left.shape
-        k, s, d, n = geo.kernel_size, geo.stride_1, geo.reach, geo.left_columns
+        b, c, h, n = lp.shape
+        k, s, d = geo.kernel_size, geo.stride_1, geo.reach
         grad_out = grad_out.contiguous()
 
         # Back through the box filter: every product map pixel receives the gradient of each
@@ -231,30 +230,31 @@ class Correlation1DFunction(torch.autograd.Function):
             grad_prod = grad_out
         if hp < h:  # rows below the last patch get no gradient
             grad_prod = F.pad(grad_prod, (0, 0, 0, h - hp))
-
-        # Back through the products, block by block as in the forward: the band of the
-        # incoming gradient is written into a zero H x w x (w + 2D) matrix G (the transpose of
-        # reading it), then dL = G R^T and dR = L G, the overlapping right windows accumulating.
-        lp, rp = _padded_pair(left, right, geo)
-        grad_prod = grad_prod / c
         if geo.stride_2 > 1:
             full = grad_prod.new_zeros(b, 2 * d + 1, h, n)
             full[:, :: geo.stride_2] = grad_prod
             grad_prod = full
+
+        # Back through the products, block by block as in the forward: the band of the
+        # incoming gradient (times 1/C) goes into a zero H x w x (w + 2D) matrix G (the
+        # transpose of reading it; off the band G stays zero, so one buffer serves every
+        # block), then dL = G R^T and dR = L G, the overlapping right windows accumulating.
         grad_lp = torch.empty_like(lp)
         grad_rp = torch.zeros_like(rp)
+        buffers = {}
         for i in range(b):
             rows_l = lp[i].permute(1, 0, 2)  # H x C x n
             rows_r = rp[i].permute(1, 0, 2)  # H x C x (n + 2D)
             for j in range(0, n, _BLOCK):
                 e = min(n, j + _BLOCK)
-                w_ = e - j
-                g = grad_prod.new_zeros(h, w_, w_ + 2 * d)
-                _band_view(g, 2 * d + 1).copy_(grad_prod[i, :, :, j:e].permute(1, 2, 0))
+                if e - j not in buffers:
+                    buffers[e - j] = grad_prod.new_zeros(h, e - j, e - j + 2 * d)
+                g = buffers[e - j]
+                torch.mul(grad_prod[i, :, :, j:e].permute(1, 2, 0), 1.0 / c, out=_band_view(g, 2 * d + 1))
                 window = rows_r[:, :, j:e + 2 * d]
                 grad_lp[i].permute(1, 0, 2)[:, :, j:e].copy_(torch.bmm(window, g.transpose(1, 2)))
                 grad_rp[i].permute(1, 0, 2)[:, :, j:e + 2 * d].add_(torch.bmm(rows_l[:, :, j:e], g))
-        x0 = geo.left_start - geo.pad
+        x0, w = geo.left_start - geo.pad, ctx.input_width
         return (_uncolumns(grad_lp, w, x0), _uncolumns(grad_rp, w, x0 - d),
                 None, None, None, None, None)
 

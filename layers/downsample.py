@@ -26,7 +26,7 @@ Exactly half the weight on NaN stays valid. Ties are compared with a relative to
 exact tie in real numbers is a tie whatever order the weights were summed in; the slow
 reference uses the same rule. A single output column (W_out = 1) has no spacing to derive a
 scale from: it is centred, c_x = (W_in - 1) / 2, with s_x = (W_in + 1) / 2, a tent reaching
-just past both borders so every input column gets a positive weight (Caffe divides by zero
+just past both borders so every input column gets a positive weight (the formula divides by zero
 there). Rows likewise.
 
 The tent weights are separable: ``_tent_matrix`` builds the H_out x H_in and W_out x W_in
@@ -93,14 +93,14 @@ def downsample(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
     Forward only: computed under ``torch.no_grad()``, the output never requires grad."""
     _checked(x, height, width)
     height, width = int(height), int(width)
-    b, c, h_in, w_in = x.shape
+    h_in, w_in = int(x.shape[2]), int(x.shape[3])
     with torch.no_grad():
         a_y = _tent_matrix(h_in, height, x.dtype, x.device)
         a_x = _tent_matrix(w_in, width, x.dtype, x.device)
-        valid = ~torch.isnan(x)
-        values = torch.where(valid, x, torch.zeros((), dtype=x.dtype, device=x.device))
-        # Values and validity in one batch of products: 2 x B x C x H x W.
-        stacked = torch.stack((values, valid.to(x.dtype)))
+        # Values (NaN set to 0) and validity in one batch of products: 2 x B x C x H x W.
+        stacked = x.new_empty((2,) + tuple(x.shape))
+        torch.nan_to_num(x, nan=0.0, posinf=float("inf"), neginf=float("-inf"), out=stacked[0])
+        stacked[1].copy_(~torch.isnan(x))
         # Contract the width first, then the height (both orders give the same sum).
         reduced = torch.matmul(a_y, torch.matmul(stacked, a_x.t()))
         value_sum, valid_weight = reduced[0], reduced[1]
@@ -108,7 +108,7 @@ def downsample(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
         total_weight = a_y.sum(1)[:, None] * a_x.sum(1)[None, :]
         out = value_sum / valid_weight
         invalid = _nan_fraction_exceeds_half(valid_weight, total_weight, x.dtype) | (total_weight <= 0)
-        out = torch.where(invalid, torch.full((), float("nan"), dtype=x.dtype, device=x.device), out)
+        out.masked_fill_(invalid, float("nan"))
     return out.contiguous()
 
 

@@ -33,23 +33,31 @@ backward) and ``GraphLaplacianLayer`` (holds the parameters). ``graph_laplacian_
 every dense L = D - A explicitly and is the slow, obviously-correct definition the fast path is
 tested against.
 
-How the fast path stays exact and fast (the dense form is 400 x 400 per patch, 6144 patches for a
-6 x 640 x 640 batch):
+How the fast path stays exact and fast (dense, a 6 x 640 x 640 batch is 6144 graphs of
+400 x 400; see benchmarks/graph_laplacian_bench.py for the measured cost):
 
-* Pairs are visited offset by offset, (dy, dx), over all patches at once, so every operation is a
-  large elementwise one on strided views and no m x m matrix is ever stored.
-* eps^2 is a maximum of per-vertex k-th nearest distances. A lower bound comes from the exact k-th
-  distance of a few likely "isolated" vertices. Every vertex that already has >= k neighbours with
-  d^2 <= bound among its spatial neighbours (Chebyshev radius ``_NEAR_RADIUS``) cannot raise the
-  maximum; only the others get an exact dense row (400 distances, partial selection by topk).
-  The result is the exact eps^2, not an estimate: no locality is assumed.
-* Because alpha * l^2 <= d^2, an offset whose alpha * l^2 exceeds a patch's eps^2 has no edge in
-  that patch. Patches are sorted by eps^2 so each offset runs on a prefix of them.
-* exp(-d^2) for d^2 above -log(tiny) (87 in float32) is a denormal: slow to compute and below
-  1.2e-38. Such weights are set to 0 (the reference keeps them; the difference is below 1e-38 per
-  pair, far below any tolerance).
-* All d^2 are computed by the same sequence of float operations, ((q_left + q_curr) + q_fine) +
-  alpha * l^2, in every code path, so a pair exactly at eps^2 is compared bit for bit.
+* Layout: patches are the innermost dimension (4 x P x P x N), and the vertex pairs are visited
+  offset by offset, (dy, dx) with each unordered pair once (760 offsets for P = 20). Every step
+  is a long vectorised elementwise operation over all patches; no m x m matrix is ever stored.
+* eps^2 is computed exactly, not estimated. Two vertices per patch with the lowest "soft degree"
+  sum_j exp(-d_ij^2) over their 5 x 5 neighbourhood get an exact dense row (400 distances,
+  partial selection by topk): their k-th distance is a lower bound b <= eps^2. A vertex that has
+  >= k neighbours with d^2 <= b among its 5 x 5 neighbours has its k-th distance <= b and cannot
+  raise the maximum; every other vertex gets a dense row too. The heuristics only decide how
+  many rows are needed; no locality is assumed.
+* alpha * l^2 <= d^2, so an offset whose alpha * l^2 exceeds a patch's eps^2 has no edge in that
+  patch. Patches are sorted by eps^2 and each offset runs on the prefix that can have edges.
+* exp(-d^2) with d^2 > d2_max = floor(-log(tiny)) (87 in float32, 708 in float64) is a denormal
+  or 0: slow lanes that make exp ~50x slower on CPU. d^2 is clamped to d2_max before exp. Where
+  eps^2 >= d2_max ("saturated" patches) the exact eps^2 is not needed and the pairs beyond d2_max
+  get exp(-d2_max) instead of a smaller weight or 0: an absolute change below 1.7e-38 per pair
+  (the reference keeps the exact values; tests compare the two). Elsewhere edges are masked by
+  d^2 <= eps^2 exactly.
+* Every d^2 is computed by the same sequence of float operations, ((q_left + q_curr) + q_fine)
+  + alpha * l^2 with q_k = (f_k(i) - f_k(j))^2, so the pair that defines eps^2 and every tie at
+  eps^2 compare bit for bit.
+* L s is accumulated in the same sweep and saved for the backward (the graphs are the costly
+  part; they are built once).
 """
 import math
 
@@ -59,12 +67,12 @@ from torch import nn
 # ITU-R BT.601 luma weights in BGR order (OpenCV channel order, as the images are read).
 LUMA_BGR = (0.114, 0.587, 0.299)
 
-# Chebyshev radius of the spatial neighbourhood used to certify that a vertex's k-th nearest
-# distance does not exceed the bound on eps^2 (a speed knob only: uncertified vertices get an
-# exact dense row). 3 keeps the uncertified fraction around 1 % on natural-looking scenes.
+# Speed knobs only (results do not depend on them), tuned on the benchmark's synthetic scenes:
+# Chebyshev radius of the neighbourhood that certifies a vertex's k-th distance is within the
+# bound of eps^2 (2: 5 x 5; about 1.5 % of the vertices then need a dense row), and the number of
+# seed vertices per patch whose exact k-th distance gives that bound.
 _NEAR_RADIUS = 2
-# Vertices per patch whose exact k-th nearest distance seeds the lower bound of eps^2 (speed only).
-_SEED_VERTICES = 4
+_SEED_VERTICES = 2
 # Patches per chunk: keeps each offset's temporaries at a few MiB (cache-sized, peak memory low).
 _CHUNK_PATCHES = 1024
 # Dense rows (vertices) per chunk when computing exact k-th nearest distances.
@@ -452,7 +460,14 @@ def graph_laplacian_loss(pred, left, curr, fine, patch_size=20, alpha=0.2, w_lef
     pred, curr, fine: B x 1 x H x W; left: B x 3 x H x W BGR 0..255 or B x 1 x H x W gray.
     Returns a 0-dim tensor; only pred receives a gradient (2 L s / n_patches).
     """
-    return GraphLaplacianFunction.apply(pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree)
+    if torch.is_grad_enabled() and isinstance(pred, torch.Tensor) and pred.requires_grad:
+        return GraphLaplacianFunction.apply(pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree)
+    # No gradient wanted (inference, torch.no_grad()): skip accumulating L s. The Function
+    # cannot tell by itself: its forward always runs with grad mode off.
+    _check_parameters(patch_size, alpha, w_left, w_curr, w_fine, min_degree)
+    _check_inputs(pred, left, curr, fine)
+    loss, _ = _graph_laplacian_forward(pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree, False)
+    return loss.to(pred.dtype)
 
 
 class GraphLaplacianLayer(nn.Module):

@@ -16,8 +16,8 @@ with ``g`` the incoming gradient (top[0]'s diff). The kink at 0 takes gradient 0
 comparison is strict, as in the forward).
 
 Three faces: ``neg_relu`` (functional), ``NegReLUFunction`` (hand-written backward) and the
-module ``NegReLU`` (no parameters). The forward is one ``torch.where``, so there is no separate
-slow reference: the tests state the formula elementwise.
+module ``NegReLU`` (no parameters). The forward is a clamp, so there is no separate slow
+reference: the tests state the formula elementwise.
 """
 import torch
 from torch import nn
@@ -28,8 +28,9 @@ __all__ = ["NegReLU", "neg_relu", "NegReLUFunction"]
 def _negative_part(x: torch.Tensor) -> torch.Tensor:
     if not torch.is_floating_point(x):
         raise ValueError(f"NegReLU expects a floating point blob, got {x.dtype} of shape {tuple(x.shape)}")
-    # where(x < 0, x, 0) rather than clamp(max=0): NaN maps to 0 as in Caffe's comparison.
-    return torch.where(x < 0, x, torch.zeros((), dtype=x.dtype, device=x.device))
+    # min(x, 0), then NaN -> 0 (NaN < 0 is false); -inf stays. Arithmetic rather than
+    # torch.where on the mask x < 0, which is several times slower on CPU.
+    return torch.nan_to_num(x.clamp(max=0), nan=0.0, neginf=float("-inf"))
 
 
 def neg_relu(x: torch.Tensor) -> torch.Tensor:
@@ -49,7 +50,8 @@ class NegReLUFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         (passes,) = ctx.saved_tensors
-        return torch.where(passes, grad_out, torch.zeros((), dtype=grad_out.dtype, device=grad_out.device))
+        # The mask multiply is torch.where(passes, grad_out, 0) for finite gradients, and faster.
+        return grad_out * passes
 
 
 class NegReLU(nn.Module):

@@ -21,9 +21,10 @@ with ``g`` the incoming gradient (top[0]'s diff: the caller's loss weight, Caffe
 count rather than by the sum of weights keeps a weight of 1.2 a real 1.2x emphasis of the
 synthetic pairs; normalising by sum(weight) would cancel a uniform weight.
 
-No gradient flows to ``target`` (ground truth, or pseudo ground truth computed without
-gradient; Caffe's loss does not propagate to its label) nor to ``weight``: the Function returns
-None for both, whatever their ``requires_grad``.
+``pred`` must be finite and ``weight`` free of NaN (ValueError naming the blob otherwise): NaN
+marks invalid ground truth only. No gradient flows to ``target`` (ground truth, or pseudo
+ground truth computed without gradient; Caffe's loss does not propagate to its label) nor to
+``weight``: both are detached, and the Function returns None for them.
 
 Three faces: ``weighted_l1_loss`` (functional), ``WeightedL1LossFunction`` (hand-written
 backward) and the module ``WeightedL1Loss``. ``weighted_l1_loss_reference`` is the slow,
@@ -53,9 +54,9 @@ def _checked(pred: torch.Tensor, target: torch.Tensor,
         raise ValueError("WeightedL1Loss pred must have at least one dimension (the batch), got a scalar")
     # Ground truth never takes a gradient, in the functional form as in the Function.
     target = target.detach()
-    if torch.isnan(pred).any():
-        raise ValueError(f"WeightedL1Loss pred {tuple(pred.shape)} contains NaN (only target may mark "
-                         f"invalid pixels with NaN)")
+    if not torch.isfinite(pred).all():
+        raise ValueError(f"WeightedL1Loss pred {tuple(pred.shape)} contains NaN or inf (only target may "
+                         f"mark invalid pixels with NaN)")
     if weight is None:
         return pred, target, None
     if not isinstance(weight, torch.Tensor):
@@ -84,9 +85,10 @@ def _masked_diff(pred: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor
     N is clamped to 1 so that an all-invalid batch gives 0 / 1 = 0 and a zero gradient (every
     masked difference is 0) instead of 0 / 0; it stays a tensor so no device sync is needed.
     """
-    valid = ~torch.isnan(target)
-    diff = torch.where(valid, pred - target, torch.zeros((), dtype=pred.dtype, device=pred.device))
-    count = valid.sum().clamp(min=1).to(pred.dtype)
+    invalid = torch.isnan(target)
+    # pred is finite (checked), so pred - target is NaN exactly where target is: zero those.
+    diff = torch.nan_to_num(pred - target, nan=0.0, posinf=float("inf"), neginf=float("-inf"))
+    count = (invalid.numel() - invalid.sum()).clamp(min=1).to(pred.dtype)
     return diff, count
 
 

@@ -20,9 +20,9 @@ def _format_table() -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        description="Convert a DispNetC/DispNetS checkpoint between formats. Caffe sources "
-                    "must match the model exactly (every blob, by layer name); the architecture "
-                    "and width are read from the blob shapes.",
+        description="Convert a DispNetC/DispNetS checkpoint between formats.\n"
+                    "Caffe sources must match the model exactly (every blob, by layer name);\n"
+                    "the architecture and width are read from the blob shapes.",
         epilog=_format_table(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("src", help="checkpoint to read")
     parser.add_argument("dst", help="checkpoint to write (replaced atomically)")

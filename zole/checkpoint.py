@@ -100,6 +100,8 @@ def _zole_version() -> str:
 def _plain(value, where: str):
     """``value`` with tuples as lists and scalar subclasses (``numpy.float64``...) as the
     builtin types, checked to hold only what weights_only loading allows."""
+    if value is None:
+        return None
     for plain_type in (bool, int, float, str):
         if isinstance(value, plain_type):
             return plain_type(value)
@@ -111,7 +113,7 @@ def _plain(value, where: str):
                 raise TypeError(f"{where} has a non-str key {key!r}")
         return {key: _plain(item, f"{where}.{key}") for key, item in value.items()}
     raise TypeError(f"{where} is a {type(value).__name__}; checkpoint metadata may hold only "
-                    "str, int, float, bool, lists and dicts")
+                    "None, str, int, float, bool, lists and dicts")
 
 
 def _checkpoint_dict(state_dict: Mapping[str, torch.Tensor], config: Mapping[str, object],
@@ -133,21 +135,29 @@ def _checkpoint_dict(state_dict: Mapping[str, torch.Tensor], config: Mapping[str
     }
 
 
-def _write_pt(path: Path, state_dict: StateDict, config, metadata) -> None:
+def _write_pt(path: Path, state_dict: StateDict, config, metadata, extra=None) -> None:
     contents = _checkpoint_dict(state_dict, config, metadata)
+    for key, value in (extra or {}).items():
+        if key in contents:
+            raise ValueError(f"extra checkpoint key {key!r} would overwrite a zole checkpoint field")
+        contents[key] = value
     with atomic_write(path) as temporary:
         torch.save(contents, temporary)
 
 
-def save_checkpoint(path, model: torch.nn.Module, metadata: Optional[dict] = None) -> Path:
+def save_checkpoint(path, model: torch.nn.Module, metadata: Optional[dict] = None,
+                    extra: Optional[dict] = None) -> Path:
     """Write ``model`` (``arch``, ``width``, state_dict with ``mean``) as a zole checkpoint.
 
     ``metadata``: provenance, e.g. ``{"source": "FlyingThings3D + KITTI object",
     "training": "ZOLE, 10k iterations, lr 5e-5"}``; ``zole_version`` and ``created`` (UTC,
     ISO 8601) are added. Only str/int/float/bool/list/dict values are allowed.
+    ``extra``: further top-level entries (tensors allowed, e.g. the training state of last.pt),
+    ignored by the loaders.
     """
     path = Path(path)
-    _write_pt(path, model.state_dict(), {"arch": model.arch, "width": model.width}, metadata)
+    _write_pt(path, model.state_dict(), {"arch": model.arch, "width": model.width}, metadata,
+              extra)
     return path
 
 

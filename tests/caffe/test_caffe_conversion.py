@@ -87,13 +87,14 @@ def test_full_dispnetc_caffemodel_to_pt_to_h5_is_exact(tmp_path, dispnetc, encod
     source = tmp_path / "DispNetCorr1D_CVPR2016.caffemodel"
     data = encode_caffemodel(caffe_net_of(model, v1=encoding["v1"]), **encoding)
     source.write_bytes(data)
+    source_sha256 = hashlib.sha256(data).hexdigest()
     del data
 
     pt = convert_checkpoint(source, tmp_path / "dispnetc.pt")
     contents = read_checkpoint(pt)
     assert contents["config"] == {"arch": "DispNetC", "width": 1.0}
     assert contents["metadata"]["source"] == source.name
-    assert contents["metadata"]["source_sha256"] == hashlib.sha256(source.read_bytes()).hexdigest()
+    assert contents["metadata"]["source_sha256"] == source_sha256
     expected = model.state_dict()
     assert set(contents["state_dict"]) == set(expected)
     for key, tensor in expected.items():

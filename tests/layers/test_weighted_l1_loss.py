@@ -179,6 +179,9 @@ def test_errors_name_the_input():
     bad_pred[0, 0, 1, 1] = NAN
     with pytest.raises(ValueError, match="pred .* contains NaN"):
         weighted_l1_loss(bad_pred, target)
+    bad_pred[0, 0, 1, 1] = float("inf")
+    with pytest.raises(ValueError, match="pred .* inf"):
+        WeightedL1Loss()(bad_pred.requires_grad_(True), target)
     with pytest.raises(ValueError, match="weight .* contains NaN"):
         weighted_l1_loss(pred, target, torch.tensor([1.0, NAN]))
     with pytest.raises(ValueError, match="dtype"):

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from zole.config import PretrainConfig
+from zole.models import DispNetC, DispNetS
 
 from .errors import BlobMismatchError
 from .net import CaffeBlob, CaffeLayer, CaffeNet
@@ -47,11 +48,10 @@ ITERATION_COUNT = PretrainConfig().iterations
 BLOB_OF_PARAM = {"weight": 0, "bias": 1}
 _PARAM_OF_BLOB = {index: name for name, index in BLOB_OF_PARAM.items()}
 
-ARCH_WITH_CORRELATION = "DispNetC"
-ARCH_WITHOUT_CORRELATION = "DispNetS"
 # conv1 of DispNetC sees one 3-channel image at a time; DispNetS sees both, stacked (6).
-_ARCH_OF_CONV1_INPUT = {3: ARCH_WITH_CORRELATION, 6: ARCH_WITHOUT_CORRELATION}
-BASE_CONV1_CHANNELS = 64
+_ARCH_OF_CONV1_INPUT = {3: DispNetC.ARCH, 6: DispNetS.ARCH}
+# conv1's num_output at width 1.0 (64): width = conv1 output channels / 64.
+_CONV1_CHANNELS_AT_WIDTH_1 = DispNetC.layer_spec("conv1").num_output
 
 
 def format_shape(shape: Sequence[int]) -> str:
@@ -258,9 +258,9 @@ def infer_config(net: CaffeNet, source: str = "Caffe checkpoint") -> Dict[str, o
     if arch is None:
         raise BlobMismatchError(f"{source}: conv1 takes {in_channels} input channels; DispNetC "
                                 "takes 3 (each image), DispNetS 6 (both images stacked)")
-    if arch == ARCH_WITH_CORRELATION and "conv_redir" not in layers:
+    if arch == DispNetC.ARCH and "conv_redir" not in layers:
         raise BlobMismatchError(f"{source}: conv1 takes 3 channels as in DispNetC, but there is "
                                 "no conv_redir layer")
     if out_channels == 0:
         raise BlobMismatchError(f"{source}: conv1 has no output channels")
-    return {"arch": arch, "width": out_channels / BASE_CONV1_CHANNELS}
+    return {"arch": arch, "width": out_channels / _CONV1_CHANNELS_AT_WIDTH_1}

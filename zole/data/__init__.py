@@ -21,6 +21,7 @@ batches of torch tensors.
 =========================  ============================================================
 """
 from .augment import SyntheticAugment
+from .cache import InMemoryCache
 from .collate import collate_stereo
 from .crops import CenterCrop, RandomCrop
 from .flyingthings3d import FlyingThings3D, export_flyingthings3d
@@ -37,7 +38,7 @@ from .sample import DOMAIN_SYNTHETIC, DOMAIN_TARGET, DOMAINS, make_sample
 from .synthetic import SyntheticStereo, flyingthings3d_80_threshold
 
 __all__ = [
-    "CenterCrop", "DOMAINS", "DOMAIN_SYNTHETIC", "DOMAIN_TARGET", "FlyingThings3D", "KITTI2015",
+    "CenterCrop", "DOMAINS", "InMemoryCache", "DOMAIN_SYNTHETIC", "DOMAIN_TARGET", "FlyingThings3D", "KITTI2015",
     "KITTIObject", "Middlebury", "MixedStereo", "PhoneCamera", "PhoneFolder",
     "PhoneStereo", "RandomCrop", "SyntheticAugment", "SyntheticStereo", "collate_stereo",
     "colorize_disparity", "export_flyingthings3d", "flyingthings3d_80_threshold", "make_sample",

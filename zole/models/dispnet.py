@@ -270,6 +270,10 @@ class _DispNet(nn.Module):
 
     ARCH: str = ""
     LAYER_TABLE: Tuple[TableEntry, ...] = ()
+    # Speed only: on CPU, feed the convolutions NHWC (channels_last) activations, which oneDNN
+    # runs 1.3-1.5x faster than NCHW here (benchmarks/bench_model.py compares both). The
+    # weights keep Caffe's layout either way; results agree to float rounding.
+    channels_last_on_cpu: bool = True
 
     def __init__(self, width: float = 1.0):
         super().__init__()
@@ -370,6 +374,8 @@ class _DispNet(nn.Module):
         # Shared weights (conv1/conv2 on both views): one call on the stacked batch is faster
         # than two and is exactly Caffe's semantics of one layer with two bottoms.
         x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, 0)
+        if self.channels_last_on_cpu and x.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)  # no-op once NHWC
         y = module(x)
         if entry.leaky_relu:
             y = F.leaky_relu(y, LEAKY_SLOPE, inplace=True)

@@ -1,0 +1,1 @@
+"""Training: supervised pretraining (Mayer et al.) and Algorithm 1 of Zoom and Learn."""

@@ -1,0 +1,162 @@
+"""Supervised DispNetC pretraining on synthetic data: the recipe of Mayer et al. (CVPR 2016).
+
+Six-scale L1 on NaN-masked, Downsampled ground truth with loss weights 0.2 .. 1.0, NegReLU,
+Adam (0.9, 0.999, eps 1e-4), weight decay 4e-4 where the prototxt's decay_mult is 1, and a
+multistep schedule: ``prototxt_ref/DispNetC_train.prototxt`` / ``DispNetC_solver.prototxt``.
+``--preset cpu`` sizes it for a 2-core machine (the shipped checkpoint's recipe).
+"""
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Tuple
+
+import torch
+
+from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
+from zole.config import PretrainConfig
+from zole.data import InMemoryCache, RandomCrop, SyntheticAugment, collate_stereo
+from zole.data.factory import KINDS, make_dataset
+from zole.inference import predict_tensor
+from zole.metrics import disparity_metrics
+from zole.models import build_model, compute_channel_mean
+
+from .engine import Trainer, build_optimizer, learning_rate, setup_distributed
+from .losses import multiscale_l1_loss
+from .stream import BatchStream
+
+
+@dataclass
+class PretrainRun:
+    """A pretraining run: the recipe plus the data, model size and bookkeeping."""
+
+    recipe: PretrainConfig = field(default_factory=PretrainConfig)
+    arch: str = field(default="DispNetC", metadata={"help": "network", "choices": ("DispNetC", "DispNetS")})
+    width: float = field(default=1.0, metadata={"help": "channel width multiplier (1.0: the paper's network)"})
+    dataset: str = field(default="synthetic", metadata={"help": "training data", "choices": KINDS})
+    root: Optional[str] = field(default=None, metadata={"help": "dataset root (real datasets)"})
+    num_pairs: Optional[int] = field(default=None, metadata={"help": "training pairs (embedded data: how many to make)"})
+    image_size: Tuple[int, int] = field(default=(320, 320), metadata={"help": "H W of the embedded data"})
+    val_pairs: int = field(default=48, metadata={"help": "synthetic test pairs for validation EPE"})
+    val_every: int = field(default=1000, metadata={"help": "iterations between validations"})
+    out: str = field(default="runs/pretrain", metadata={"help": "output folder"})
+    seed: int = field(default=0, metadata={"help": "seed of initialisation and data order"})
+    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
+    resume: bool = field(default=False, metadata={"help": "continue from OUT/last.pt"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is "
+                                                       "fastest on a machine whose cores are busy)"})
+    preset: str = field(default="paper", metadata={"help": "paper: the published recipe; cpu: sized for 2 cores",
+                                                   "choices": ("paper", "cpu")})
+
+
+def cpu_preset(run: PretrainRun) -> PretrainRun:
+    """The recipe of the shipped checkpoint: DispNetC width 0.25 on 256 x 256 crops of
+    3000 synthetic 320 x 320 pairs, 8k iterations of batch 4, lr halved at 5k, 6.5k, 7.5k."""
+    recipe = dataclasses.replace(run.recipe, batch_size=4, crop=(256, 256), iterations=8_000,
+                                 lr_steps=(5_000, 6_500, 7_500))
+    return dataclasses.replace(run, recipe=recipe, width=0.25, num_pairs=3000, val_every=1000)
+
+
+def resolve_run(args) -> PretrainRun:
+    """Defaults, then the preset, then every flag given on the command line."""
+    base = PretrainRun()
+    if getattr(args, "preset", None) == "cpu":
+        base = dataclasses.replace(cpu_preset(base), preset="cpu")
+    return dataclass_from_arguments(PretrainRun, args, base)
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).resolve().parent, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, cwd=Path(__file__).resolve().parent,
+                               timeout=10).stdout.strip()
+        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _training_data(run: PretrainRun):
+    base = make_dataset(run.dataset, "train", run.root, run.num_pairs, run.image_size, run.seed)
+    cached = InMemoryCache(base)
+    return cached, RandomCrop(SyntheticAugment(cached, seed=run.seed), run.recipe.crop, seed=run.seed)
+
+
+def _validation(run: PretrainRun):
+    return make_dataset(run.dataset, "test", run.root, run.val_pairs, run.image_size, run.seed)
+
+
+def validate_epe(model, dataset, device, batch_size: int = 8) -> dict:
+    """EPE and 3-px error of ``model`` (deploy pipeline) over a dataset with ground truth."""
+    preds, gts = [], []
+    for start in range(0, len(dataset), batch_size):
+        batch = collate_stereo([dataset[i] for i in range(start, min(len(dataset), start + batch_size))])
+        pred = predict_tensor(model, batch["left"].to(device), batch["right"].to(device))
+        preds.append(pred.cpu())
+        gts.append(batch["disp"])
+    metrics = disparity_metrics(torch.cat(preds), torch.cat(gts))
+    return {"epe": metrics["epe"], "3px": metrics["3px"]}
+
+
+def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, progress: bool = True):
+    """Train and return the Trainer's RunResult; writes OUT/{config.json, command.sh,
+    log.jsonl, validation.jsonl, last.pt, best.pt}."""
+    if run.threads:
+        torch.set_num_threads(run.threads)
+    dist_info = setup_distributed(run.device)
+    torch.manual_seed(run.seed)
+    model = build_model(run.arch, run.width).to(dist_info.device)
+    cached, train_data = _training_data(run)
+    if not run.resume:
+        # The per-channel mean of the training images (Caffe's img0s_aug blob 2).
+        count = min(len(cached), 200)
+        mean = compute_channel_mean(cached[i]["left"] for i in range(count))
+        model.mean.copy_(mean.reshape(model.mean.shape).to(model.mean))
+    optimizer = build_optimizer(model, run.recipe.solver)
+    stream = BatchStream(train_data, run.recipe.batch_size, run.seed,
+                         rank=dist_info.rank, world_size=dist_info.world_size)
+    net = model
+    if dist_info.world_size > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dist_info.device.index] if dist_info.device.type == "cuda" else None)
+    val_data = _validation(run)
+
+    def step(iteration):
+        batch = stream.batch(iteration)
+        left = model.preprocess(batch["left"].to(dist_info.device))
+        right = model.preprocess(batch["right"].to(dist_info.device))
+        model.train()
+        predictions = net(left, right)
+        loss, terms = multiscale_l1_loss(predictions, batch["disp"].to(dist_info.device),
+                                         run.recipe.loss_weights)
+        out = {"loss": loss}
+        out.update({f"loss{6 - i}": torch.tensor(t) for i, t in enumerate(terms)})
+        return out
+
+    metadata = {
+        "source": f"{run.dataset} ({'embedded, ' + 'x'.join(map(str, run.image_size)) if run.dataset.startswith('synthetic') else run.root})",
+        "training": "supervised DispNetC pretraining (Mayer et al. recipe), tools/pretrain.py",
+        "command": " ".join(["python"] + list(sys.argv if argv is None else argv)),
+        "seed": run.seed,
+        "commit": git_commit(),
+        "recipe": to_jsonable(run),
+    }
+    trainer = Trainer(model, optimizer, step, run.out, run.recipe.iterations,
+                      lambda it: learning_rate(run.recipe.solver.lr, it, run.recipe.lr_steps,
+                                               run.recipe.lr_gamma),
+                      validate=lambda: validate_epe(model, val_data, dist_info.device),
+                      val_every=run.val_every, best_key="epe", higher_is_better=False,
+                      metadata=metadata, dist_info=dist_info, progress=progress,
+                      description="pretrain")
+    if dist_info.is_main:
+        write_resolved_config(run.out, run, argv)
+    if run.resume:
+        trainer.resume()
+    return trainer.run(stop_after=stop_after)
+
+
+__all__ = ["PretrainRun", "cpu_preset", "resolve_run", "pretrain", "validate_epe", "git_commit"]
