@@ -339,3 +339,13 @@ def test_raw_module_refuses_mismatched_or_wrong_channel_inputs():
 
 def test_predictions_are_named_coarse_to_fine():
     assert PREDICTIONS == tuple(f"predict_flow{level}" for level in range(6, 0, -1))
+
+
+def test_nhwc_speed_path_equals_nchw():
+    model = random_small(DispNetC, seed=7).eval()
+    img0, img1 = torch.randn(1, 3, 64, 128), torch.randn(1, 3, 64, 128)
+    with torch.no_grad():
+        fast = model(img0, img1)
+        model.channels_last_on_cpu = False
+        plain = model(img0, img1)
+    assert torch.allclose(fast, plain, rtol=1e-4, atol=1e-5 * plain.abs().max())

@@ -54,9 +54,9 @@ class PretrainRun:
 
 def cpu_preset(run: PretrainRun) -> PretrainRun:
     """The recipe of the shipped checkpoint: DispNetC width 0.25 on 256 x 256 crops of
-    3000 synthetic 320 x 320 pairs, 8k iterations of batch 4, lr halved at 5k, 6.5k, 7.5k."""
-    recipe = dataclasses.replace(run.recipe, batch_size=4, crop=(256, 256), iterations=8_000,
-                                 lr_steps=(5_000, 6_500, 7_500))
+    3000 synthetic 320 x 320 pairs, 6k iterations of batch 4, lr halved at 4k, 5k, 5.6k."""
+    recipe = dataclasses.replace(run.recipe, batch_size=4, crop=(256, 256), iterations=6_000,
+                                 lr_steps=(4_000, 5_000, 5_600))
     return dataclasses.replace(run, recipe=recipe, width=0.25, num_pairs=3000, val_every=1000)
 
 

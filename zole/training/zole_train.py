@@ -1,0 +1,235 @@
+"""Algorithm 1 of Zoom and Learn (Pang et al., CVPR 2018): fine-tuning on unlabelled pairs.
+
+Each iteration draws a batch from the shuffled mixed list of target-domain pairs (no ground
+truth) and synthetic pairs (ground truth). For the target pairs of the batch:
+
+- the zoomed pseudo ground truth, eq. (1): D = (1/r) down_r(S(up_r(P); Theta(k))), computed
+  with the current weights and no gradient (``zole.inference.predict_tensor(..., zoom=r)``);
+- the current estimate S(P; Theta(k)) is the training forward itself, detached;
+- the graph Laplacians come from (left image, current estimate, D) (``GraphLaplacianLayer``).
+
+Loss = WeightedL1Loss(S, target; 1.2 on synthetic pairs, 1.0 on target pairs, target = the
+ground truth or D) + 1.5 x GraphLaplacianLayer(S on the target pairs). S is the full-resolution
+output: predict_flow1 (half the input size) clamped by NegReLU, resized bilinearly to the
+crop size and negated (``losses.full_resolution``); no multi-scale term remains. Validation
+every 500 iterations by the PSNR of the left image synthesised from the right image and the
+predicted disparity, keeping the best model.
+
+Modes on one code path: ``zole`` (the paper), ``zole-s`` (no graph term; it learns its own
+finer output from D), ``dispnetc-80`` (fine-tuning on the synthetic pairs only).
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from typing import Optional, Tuple
+
+import torch
+
+from layers import graph_laplacian_loss, weighted_l1_loss
+from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
+from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
+from zole.config import ZoleConfig
+from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment, collate_stereo
+from zole.data.factory import KINDS, make_dataset
+from zole.inference import predict_tensor
+from zole.metrics import photometric_metrics
+
+from .engine import Trainer, build_optimizer, setup_distributed
+from .losses import full_resolution
+from .pretrain import git_commit
+from .stream import BatchStream
+
+MODES = ("zole", "zole-s", "dispnetc-80")
+
+
+@dataclass
+class ZoleRun:
+    """A run of Algorithm 1: the paper's hyper-parameters plus data and bookkeeping."""
+
+    zole: ZoleConfig = field(default_factory=ZoleConfig)
+    checkpoint: Optional[str] = field(default=None, metadata={"help": f"pretrained model (default: the shipped {DEFAULT_CHECKPOINT.name})"})
+    target: str = field(default="phone", metadata={"help": "target-domain training pairs (ground truth never used)", "choices": KINDS})
+    target_root: Optional[str] = field(default=None, metadata={"help": "root of --target (real datasets)"})
+    synthetic: str = field(default="synthetic-80", metadata={"help": "synthetic pairs with ground truth", "choices": KINDS})
+    synthetic_root: Optional[str] = field(default=None, metadata={"help": "root of --synthetic"})
+    val: str = field(default="phone", metadata={"help": "target-domain validation pairs (photometric, no ground truth)", "choices": KINDS})
+    val_root: Optional[str] = field(default=None, metadata={"help": "root of --val"})
+    num_target: Optional[int] = field(default=None, metadata={"help": "target training pairs (embedded: how many)"})
+    num_synthetic: Optional[int] = field(default=None, metadata={"help": "synthetic training pairs"})
+    num_val: Optional[int] = field(default=None, metadata={"help": "validation pairs"})
+    image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
+    out: str = field(default="runs/zole", metadata={"help": "output folder"})
+    resume: bool = field(default=False, metadata={"help": "continue from OUT/last.pt"})
+    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
+    seed: int = field(default=0, metadata={"help": "seed of the data order and crops"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
+    preset: str = field(default="paper", metadata={"help": "paper: the published values; cpu: sized for a 2-core machine", "choices": ("paper", "cpu")})
+
+
+def cpu_preset(run: ZoleRun) -> ZoleRun:
+    """Algorithm 1 sized for a 2-core machine and the shipped width-0.25 model: 320 x 320
+    embedded pairs (the paper: 768 x 768), 256 x 256 crops (640 x 640), batch 4 (6),
+    360 iterations (10^4) validated every 60 (500) on 24 pairs; lr, zoom, weights as published."""
+    zole = dataclasses.replace(run.zole, iterations=360, batch_size=4, crop=(256, 256), val_every=60)
+    return dataclasses.replace(run, zole=zole, image_size=(320, 320), num_target=400,
+                               num_synthetic=400, num_val=24, threads=1)
+
+
+def resolve_run(args) -> ZoleRun:
+    """Defaults, then the preset, then every flag given on the command line."""
+    base = ZoleRun()
+    if getattr(args, "preset", None) == "cpu":
+        base = dataclasses.replace(cpu_preset(base), preset="cpu")
+    return dataclass_from_arguments(ZoleRun, args, base)
+
+
+def _check(run: ZoleRun) -> None:
+    cfg = run.zole
+    if cfg.mode not in MODES:
+        raise ValueError(f"--mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+    if cfg.zoom <= 0:
+        raise ValueError(f"--zoom must be > 0, got {cfg.zoom}")
+    for size in cfg.crop:
+        if size % 64:
+            raise ValueError(f"--crop {cfg.crop[0]} {cfg.crop[1]}: DispNetC needs multiples of 64")
+    if any(c > s for c, s in zip(cfg.crop, run.image_size)) and run.target in ("phone",):
+        raise ValueError(f"--crop {cfg.crop} is larger than --image-size {run.image_size}")
+
+
+def _datasets(run: ZoleRun):
+    """The training list of Algorithm 1 and the validation pairs."""
+    cfg = run.zole
+    synthetic = make_dataset(run.synthetic, "train", run.synthetic_root, run.num_synthetic,
+                             run.image_size, run.seed, domain="synthetic")
+    synthetic = RandomCrop(SyntheticAugment(InMemoryCache(synthetic), seed=run.seed), cfg.crop, seed=run.seed)
+    if cfg.mode == "dispnetc-80":
+        train, shuffle = synthetic, True
+    else:
+        target = make_dataset(run.target, "train", run.target_root, run.num_target, run.image_size,
+                              run.seed, domain="target", hide_ground_truth=True)
+        target = RandomCrop(InMemoryCache(target), cfg.crop, seed=run.seed + 1)
+        train, shuffle = MixedStereo(target, synthetic, seed=run.seed), False
+    val = make_dataset(run.val, "val", run.val_root, run.num_val, run.image_size, run.seed,
+                       hide_ground_truth=True)
+    return train, shuffle, InMemoryCache(val)
+
+
+def _share(dist_info, local: float) -> float:
+    """local / global count x world: turns a per-process mean into this process's part of
+    the global mean, so DDP's gradient averaging equals one process on the whole batch."""
+    total = dist_info.all_sum(local)
+    return 0.0 if total == 0 else local * dist_info.world_size / total
+
+
+def make_step(run: ZoleRun, model, net, stream: BatchStream, dist_info):
+    """The loss of one iteration of Algorithm 1 (one function for all three modes)."""
+    cfg = run.zole
+    graph = dataclasses.asdict(cfg.graph)
+    device = dist_info.device
+
+    def step(iteration):
+        batch = stream.batch(iteration)
+        left, right = batch["left"].to(device), batch["right"].to(device)
+        is_target = (~batch["is_synthetic"]).to(device)
+        target = batch["disp"].to(device)
+        if cfg.mode != "dispnetc-80" and bool(is_target.any()):
+            # Eq. (1) with the current weights, no gradient: the zoomed pseudo ground truth D.
+            fine = predict_tensor(model, left[is_target], right[is_target], zoom=cfg.zoom)
+            target[is_target] = fine
+        model.train()
+        predictions = net(model.preprocess(left), model.preprocess(right))
+        pred = full_resolution(predictions[-1], left.shape[-2:])
+        weight = torch.where(is_target, torch.full_like(is_target, cfg.target_weight, dtype=pred.dtype),
+                             torch.full_like(is_target, cfg.synthetic_weight, dtype=pred.dtype))
+        l1 = weighted_l1_loss(pred, target, weight)
+        valid = float(torch.isfinite(target).sum())
+        loss = l1 * _share(dist_info, valid)
+        out = {"l1": l1.detach()}
+        n_target = int(is_target.sum())
+        if cfg.mode == "zole":
+            if n_target:
+                # S(P; Theta(k)) is this forward, detached: no second forward.
+                current = pred[is_target]
+                lap = graph_laplacian_loss(current, left[is_target], current.detach(),
+                                           target[is_target], **graph)
+            else:
+                lap = pred.sum() * 0.0
+            out["graph"] = lap.detach()
+            loss = loss + cfg.graph_weight * lap * _share(dist_info, float(n_target))
+        out["loss"] = loss
+        out["target_pairs"] = torch.tensor(float(n_target))
+        return out
+
+    return step
+
+
+def make_validation(model, val_dataset, device, batch_size: int = 4):
+    """Mean PSNR and SSIM of the synthesised left image over the validation pairs."""
+
+    def validate():
+        psnrs, ssims = [], []
+        for start in range(0, len(val_dataset), batch_size):
+            batch = collate_stereo([val_dataset[i] for i in range(start, min(len(val_dataset), start + batch_size))])
+            pred = predict_tensor(model, batch["left"].to(device), batch["right"].to(device)).cpu()
+            metrics = photometric_metrics(batch["left"], batch["right"], pred)
+            psnrs.append(metrics["psnr"] * len(pred))
+            ssims.append(metrics["ssim"] * len(pred))
+        n = len(val_dataset)
+        return {"psnr": sum(psnrs) / n, "ssim": sum(ssims) / n}
+
+    return validate
+
+
+def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progress: bool = True):
+    """Run Algorithm 1; returns (model, RunResult). Writes OUT/{config.json, command.sh,
+    log.jsonl, validation.jsonl, best.pt, last.pt}."""
+    _check(run)
+    if run.threads:
+        torch.set_num_threads(run.threads)
+    dist_info = setup_distributed(run.device)
+    cfg = run.zole
+    model = load_checkpoint(run.checkpoint, map_location=dist_info.device)
+    for p in model.parameters():  # load_checkpoint gives an eval model; training needs grads
+        p.requires_grad_(True)
+    frozen_biases(model)
+    torch.manual_seed(run.seed)
+    train, shuffle, val = _datasets(run)
+    stream = BatchStream(train, cfg.batch_size, run.seed, shuffle=shuffle,
+                         rank=dist_info.rank, world_size=dist_info.world_size)
+    optimizer = build_optimizer(model, cfg.solver)
+    net = model
+    if dist_info.world_size > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dist_info.device.index] if dist_info.device.type == "cuda" else None)
+    metadata = {
+        "source": f"{run.checkpoint or DEFAULT_CHECKPOINT.name} adapted to {run.target}"
+                  f"{' ' + run.target_root if run.target_root else ''}",
+        "training": f"{cfg.mode} (Zoom and Learn, Algorithm 1), tools/train_zole.py",
+        "command": " ".join(["python"] + list(sys.argv if argv is None else argv)),
+        "seed": run.seed, "commit": git_commit(), "recipe": to_jsonable(run),
+    }
+    trainer = Trainer(model, optimizer, make_step(run, model, net, stream, dist_info), run.out,
+                      cfg.iterations, lambda it: cfg.solver.lr,
+                      validate=make_validation(model, val, dist_info.device),
+                      val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
+                      metadata=metadata, dist_info=dist_info, progress=progress,
+                      description=cfg.mode)
+    if dist_info.is_main:
+        write_resolved_config(run.out, run, argv)
+    if run.resume:
+        trainer.resume()
+    result = trainer.run(stop_after=stop_after)
+    return model, result
+
+
+def frozen_biases(model) -> None:
+    """Deconvolution biases stay frozen at zero (lr_mult 0 in the prototxt)."""
+    for name, kind, module in model.caffe_layers():
+        if kind == "Deconvolution" and module.bias is not None:
+            module.bias.requires_grad_(False)
+
+
+__all__ = ["MODES", "ZoleRun", "cpu_preset", "resolve_run", "train_zole", "make_step",
+           "make_validation", "frozen_biases"]
