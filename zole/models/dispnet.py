@@ -19,7 +19,7 @@ Blobs of DispNetC (B x C x H x W; input H, W multiples of 64)::
     img0, img1          B x 3 x H x W        x 1/255 - mean (what Caffe's conv1 sees)
     conv1a, conv1b      B x 64 x H/2 x W/2   conv 7/2/3, shared
     conv2a, conv2b      B x 128 x H/4        conv 5/2/2, shared
-    corr                B x 81 x H/4         Correlation1D(conv2a, conv2b), pad 40, max_displacement 40
+    corr                B x 81 x H/4         Correlation1D(conv2a, conv2b), pad 40, max_disp. 40
     conv_redir          B x 64 x H/4         conv 1/1/0 of conv2a
     conv3 .. conv6_1    .. B x 1024 x H/64   on [corr, conv_redir] (145 channels)
     predict_flow6 .. 1  B x 1 x H/64 .. H/2  NEGATIVE disparity in input pixels, no activation
@@ -35,7 +35,13 @@ sees ``conv2``'s 128 channels); its level-2 and level-1 concatenations use ``con
 
 ``width`` scales every channel count for CPU-sized models: num_output -> max(1, round(c width)).
 The correlation's 81 channels, the 1-channel predictions and the 1 -> 1 ``upsample_flow*``
-layers do not scale. width 1.0 is the paper's network.
+layers do not scale. width 1.0 is the paper's network. A Caffe file records no width; the
+checkpoint code reads it back as conv1's channels / 64, so widths that are multiples of 1/64
+(0.125, 0.25, ...) survive a round trip through .caffemodel.
+
+Initialisation is the release's train.prototxt: weight_filler msra (N(0, 2 / fan_in)), bias_filler
+constant 0. Deconvolution biases have lr_mult 0 and stay at zero (requires_grad False);
+``zole.models.param_groups`` gives the optimiser the lr_mult / decay_mult of every other blob.
 """
 from __future__ import annotations
 
@@ -365,7 +371,8 @@ class _DispNet(nn.Module):
                 f"{self.arch}.forward: input size {height} x {width} (H x W) must be a positive "
                 f"multiple of {INPUT_MULTIPLE}; resize it to "
                 f"{-(-height // INPUT_MULTIPLE) * INPUT_MULTIPLE} x "
-                f"{-(-width // INPUT_MULTIPLE) * INPUT_MULTIPLE} first (zole.inference.predict does)")
+                f"{-(-width // INPUT_MULTIPLE) * INPUT_MULTIPLE} first (zole.inference.predict "
+                "does)")
 
     def _run_layer(self, entry: LayerSpec, blobs: Dict[str, torch.Tensor]) -> None:
         module = getattr(self, entry.name)

@@ -1,0 +1,35 @@
+#!/usr/bin/env python
+"""Adapt a pretrained DispNetC to a new camera with Zoom and Learn (Algorithm 1).
+
+With no arguments (--preset cpu; any other argument makes the default --preset paper): the shipped model is adapted to the embedded phone-like target domain with
+the embedded synthetic domain, sized for a 2-core CPU (--preset cpu), then a before/after table
+is printed (target test split: PSNR/SSIM of the synthesised left image, EPE/3-px error from the
+hidden ground truth; synthetic test split: EPE/3-px error).
+
+    python tools/train_zole.py                                    # the embedded default
+    python tools/train_zole.py --preset paper --target folder --target-root PAIRS \\
+        --val folder --val-root VAL_PAIRS --synthetic flyingthings3d-80 --synthetic-root FT3D
+    torchrun --nproc_per_node 2 tools/train_zole.py --preset cpu  # DistributedDataParallel
+"""
+import argparse
+import sys
+
+from zole.cli import add_dataclass_arguments, run_cli
+
+
+def main(argv):
+    from zole.training.zole_train import ZoleRun, resolve_run
+    from zole.training.zole_report import finish_run
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_dataclass_arguments(parser, ZoleRun)
+    parser.add_argument("--no-report", action="store_true", help="skip the before/after evaluation")
+    args = parser.parse_args(argv)
+    if args.preset is None:  # the embedded default with no arguments; the paper's values otherwise
+        args.preset = "paper" if argv else "cpu"
+    run = resolve_run(args)
+    return finish_run(run, ["tools/train_zole.py"] + list(argv), report=not args.no_report)
+
+
+if __name__ == "__main__":
+    run_cli(main, sys.argv[1:])
