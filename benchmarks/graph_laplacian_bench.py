@@ -20,7 +20,8 @@ gradients. The graph term runs on two inputs:
   denormal limit and every vertex pair has to be visited: the worst case.
 
 Times are medians (``_timing.median_time``, one warm-up); the two heavy cases run
-``min(repeats, 3)`` times. Peak extra memory is the growth of the resident set of a
+``min(repeats, 3)`` times, in rounds that alternate yardstick, scene and noise so that each
+ratio to the yardstick is taken within one round. Peak extra memory is the growth of the resident set of a
 fresh process while it runs one forward + backward on inputs it loaded beforehand (Linux /proc
 high-water mark, reset before the run; CPU), or
 ``torch.cuda.max_memory_allocated`` above the inputs (CUDA). The machine may be shared: compare
@@ -29,10 +30,10 @@ per-core figures there (OpenMP fork/join per operation stalls when the other cor
 """
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
 import torch
 import torch.nn.functional as F
@@ -208,52 +209,66 @@ def _peak_extra_mb(case, inputs, device):
     return float(result.stdout.strip().splitlines()[-1])
 
 
+def _once(fn):
+    """Seconds of one call of ``fn`` (no warm-up)."""
+    return median_time(fn, repeats=1, warmup=0)
+
+
 def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
     """Rows (dicts: name, shape, fwd_ms, fwd_bwd_ms, peak_extra_mem_mb, runs, vs_yardstick).
 
-    fwd: the loss under torch.no_grad(); fwd_bwd: loss with pred requiring a gradient, then
-    backward (graph building included in both). vs_yardstick: fwd_bwd / the yardstick's. The
-    reference row (one run on 25 patches) also carries full_batch_estimate_s, its time scaled
-    to the batch's number of patches.
+    fwd: the loss under torch.no_grad(); fwd_bwd: the loss with pred requiring a gradient, then
+    backward (graph building included in both). vs_yardstick: median over rounds of this case's
+    fwd_bwd over the yardstick's, both timed in the same round (rounds alternate the cases, so a
+    change of the machine's load affects both sides of a ratio alike). The reference row (one run
+    on 25 patches) also carries full_batch_estimate_s: its time scaled to the batch's patches.
     """
     device = torch.device(device)
     batch, height, width = _training_shape(quick)
     heavy = min(repeats, _HEAVY_REPEATS)
-    rows = []
-
-    def row(name, shape, fwd, fwd_bwd, runs, case, inputs):
-        peak = _peak_extra_mb(case, inputs, device) if memory else None
-        rows.append(dict(name=name, shape=shape, fwd_ms=fwd * 1e3, fwd_bwd_ms=fwd_bwd * 1e3,
-                         peak_extra_mem_mb=peak, runs=runs))
-
-    for name, make, runs in (("fast, synthetic scene", synthetic_scene, repeats),
-                             ("fast, uniform noise (worst case)", noise_inputs, heavy)):
-        inputs = make(batch, height, width, device=device)
-        row(name, _shape_text(inputs[0]), median_time(lambda: _graph_fwd(inputs), runs),
-            median_time(lambda: _graph_fwd_bwd(inputs), runs), runs, "graph", inputs)
-
-    # The dense reference on a few patches only: it is a Python loop over patches.
-    small = tuple(t[:1, :, :100, :100] for t in synthetic_scene(1, 100, 100, device=device))
-    pred = small[0].detach().requires_grad_(True)
-    start = time.perf_counter()
-    graph_laplacian_reference(pred, *small[1:]).backward()
-    reference_s = time.perf_counter() - start
-    patches = (small[0].shape[2] // 20) * (small[0].shape[3] // 20)
-    reference_row = dict(name=f"reference (dense L), {patches} patches", shape=_shape_text(small[0]),
-                         fwd_ms=None, fwd_bwd_ms=reference_s * 1e3, peak_extra_mem_mb=None, runs=1)
-    rows.append(reference_row)
-
+    scene = synthetic_scene(batch, height, width, device=device)
+    noise = noise_inputs(batch, height, width, device=device)
     model = EncoderYardstick().to(device)
     g = torch.Generator().manual_seed(1)
     left, right = (torch.rand(batch, 3, height, width, generator=g).mul_(255).to(device) for _ in range(2))
-    row("DispNetC encoder yardstick", f"{_shape_text(left)} x2", median_time(lambda: _yardstick_fwd(model, left, right), heavy),
-        median_time(lambda: _yardstick_fwd_bwd(model, left, right), heavy), heavy, "yardstick", (left, right))
 
-    yardstick_ms = rows[-1]["fwd_bwd_ms"]
-    for r in rows:
-        r["vs_yardstick"] = r["fwd_bwd_ms"] / yardstick_ms
-    reference_row["full_batch_estimate_s"] = reference_s * (batch * (height // 20) * (width // 20)) / patches
-    return rows
+    scene_fwd = median_time(lambda: _graph_fwd(scene), repeats)
+    scene_fwd_bwd = median_time(lambda: _graph_fwd_bwd(scene), repeats)
+    noise_fwd = median_time(lambda: _graph_fwd(noise), heavy)
+    yardstick_fwd = median_time(lambda: _yardstick_fwd(model, left, right), heavy)
+    _yardstick_fwd_bwd(model, left, right)  # warm-up
+    _graph_fwd_bwd(noise)
+    rounds = []
+    for _ in range(heavy):
+        rounds.append((_once(lambda: _yardstick_fwd_bwd(model, left, right)),
+                       _once(lambda: _graph_fwd_bwd(scene)),
+                       _once(lambda: _graph_fwd_bwd(noise))))
+    yardstick_fwd_bwd = statistics.median(r[0] for r in rounds)
+
+    # The dense reference on a few patches only: it is a Python loop over patches.
+    small = synthetic_scene(1, 100, 100, device=device)
+    pred = small[0].detach().requires_grad_(True)
+    reference_s = _once(lambda: graph_laplacian_reference(pred, *small[1:]).backward())
+    patches = (small[0].shape[2] // 20) * (small[0].shape[3] // 20)
+
+    def peak(case, inputs):
+        return _peak_extra_mb(case, inputs, device) if memory else None
+
+    return [
+        dict(name="fast, synthetic scene", shape=_shape_text(scene[0]), runs=repeats,
+             fwd_ms=scene_fwd * 1e3, fwd_bwd_ms=scene_fwd_bwd * 1e3, peak_extra_mem_mb=peak("graph", scene),
+             vs_yardstick=statistics.median(r[1] / r[0] for r in rounds)),
+        dict(name="fast, uniform noise (worst case)", shape=_shape_text(noise[0]), runs=heavy,
+             fwd_ms=noise_fwd * 1e3, fwd_bwd_ms=statistics.median(r[2] for r in rounds) * 1e3,
+             peak_extra_mem_mb=peak("graph", noise), vs_yardstick=statistics.median(r[2] / r[0] for r in rounds)),
+        dict(name=f"reference (dense L), {patches} patches", shape=_shape_text(small[0]), runs=1,
+             fwd_ms=None, fwd_bwd_ms=reference_s * 1e3, peak_extra_mem_mb=None,
+             vs_yardstick=reference_s / yardstick_fwd_bwd,
+             full_batch_estimate_s=reference_s * (batch * (height // 20) * (width // 20)) / patches),
+        dict(name="DispNetC encoder yardstick", shape=f"{_shape_text(left)} x2", runs=heavy,
+             fwd_ms=yardstick_fwd * 1e3, fwd_bwd_ms=yardstick_fwd_bwd * 1e3,
+             peak_extra_mem_mb=peak("yardstick", (left, right)), vs_yardstick=1.0),
+    ]
 
 
 def _format(value, pattern):

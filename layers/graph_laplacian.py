@@ -307,8 +307,8 @@ def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, m
             count[ra, ca].add_(inside)
             count[rb, cb].add_(inside)
         del planes
-        # Patches whose bound already reaches d2_max need no exact eps^2: every weight with
-        # d^2 > d2_max is treated as 0 anyway (see _laplacian_sweep).
+        # Patches whose bound already reaches d2_max need no exact eps^2: the sweep treats every
+        # pair beyond d2_max alike whatever eps is (see _laplacian_sweep).
         count[..., bound >= d2_max] = min_degree
         open_y, open_x, open_patch = torch.nonzero(count < min_degree, as_tuple=True)
         bound_all = f.new_zeros(n)

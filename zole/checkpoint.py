@@ -10,7 +10,7 @@ A zole checkpoint is a ``torch.save``d dict that ``torch.load(path, weights_only
      "metadata": {"source", "training", "zole_version", "created", ...}}
 
 ``FORMATS`` maps file extensions to readers and writers (``.pt``, ``.caffemodel``,
-``.caffemodel.h5`` / ``.h5``); ``load_any``/``save_any`` dispatch on it and
+``.caffemodel.h5`` / ``.h5``, ``.onnx``: ``zole.onnx``); ``load_any``/``save_any`` dispatch on it and
 ``tools/convert_checkpoint.py`` is ``convert_checkpoint``. Another format is one more entry.
 Every file is written atomically (``atomic_write``): a failed write leaves no partial file and
 keeps whatever was at the path before.
@@ -325,6 +325,20 @@ def _save_caffe_hdf5(path: Path, state_dict: StateDict, config, metadata) -> Non
         write_caffe_hdf5(temporary, net)
 
 
+def _load_onnx(path: Path) -> Loaded:
+    # Imported here: zole.onnx imports this module (and onnx is only needed for .onnx files).
+    from zole.onnx.weights import read_onnx_weights
+    state_dict, config, metadata = read_onnx_weights(path)
+    _check_state_dict(state_dict, _skeleton(config, path), path, _describe(config))
+    return state_dict, config, metadata
+
+
+def _save_onnx(path: Path, state_dict: StateDict, config, metadata) -> None:
+    """The full deploy pipeline with the defaults of tools/export_onnx.py."""
+    from zole.onnx.export import export_onnx
+    export_onnx(_model_with_weights(config, state_dict, path), path, metadata=metadata)
+
+
 @dataclass(frozen=True)
 class CheckpointFormat:
     """One file format: the extensions that select it, and its reader and writer (None where
@@ -341,6 +355,7 @@ FORMATS = (
     CheckpointFormat("binary Caffe model", (".caffemodel",), _load_caffemodel, _save_caffemodel),
     CheckpointFormat("Caffe HDF5 model", (".caffemodel.h5", ".h5"), _load_caffe_hdf5,
                      _save_caffe_hdf5),
+    CheckpointFormat("ONNX deploy model", (".onnx",), _load_onnx, _save_onnx),
 )
 
 

@@ -119,6 +119,11 @@ def run_cli(main: Callable[[List[str]], int], argv: List[str] = None) -> None:
     except (UserError, FileNotFoundError, ValueError) as err:  # errors the user can cause
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except RuntimeError as err:
+        if type(err).__name__ != "TrainingDiverged":
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)

@@ -57,10 +57,10 @@ def _loss_and_grad(function, pred, left, curr, fine, **params):
 CONFIGS = [
     # batch, height, width, patch_size, min_degree, gray, extra parameters
     (2, 23, 27, 5, 4, False, {}),
-    (1, 41, 62, 20, 4, False, {}),
+    (1, 41, 42, 20, 4, False, {}),
     (2, 13, 18, 4, 8, True, {"alpha": 0.5, "w_left": 0.1, "w_curr": 1.3, "w_fine": 0.5}),
-    (1, 45, 41, 20, 1, False, {"alpha": 0.05}),
-    (1, 40, 20, 20, 8, True, {"w_fine": 1.5}),
+    (1, 25, 41, 20, 1, False, {"alpha": 0.05}),
+    (1, 20, 39, 20, 8, True, {"w_fine": 1.5}),
     (3, 10, 11, 5, 1, False, {"alpha": 1.0, "w_left": 0.0}),
 ]
 
@@ -195,6 +195,7 @@ def _patch_loss(pred, left, curr, fine):
 
 
 def test_keeps_an_edge_shared_by_left_and_fine_that_curr_lacks():
+    """Paper Sec. 4.2, case (i): a boundary in f_fine and f_left but not f_curr is promoted."""
     _, x, texture = _grid()
     left = torch.where(x < 10, 60.0, 180.0) + texture
     fine = torch.where(x < 10, 20.0, 35.0)
@@ -207,6 +208,7 @@ def test_keeps_an_edge_shared_by_left_and_fine_that_curr_lacks():
 
 @pytest.mark.parametrize("artefact", ["blob", "step"])
 def test_penalises_an_artefact_only_in_curr(artefact):
+    """Paper Sec. 4.2, case (ii): a pattern in f_curr alone is penalised on s."""
     y, x, texture = _grid()
     left = 100.0 + 2.0 * x + texture
     fine = 25.0 + 0.3 * x

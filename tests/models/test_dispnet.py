@@ -11,7 +11,7 @@ from layers import correlation1d_reference
 from zole.models import (PREDICTIONS, DispNetC, DispNetS, build_model, compute_channel_mean,
                          preprocess)
 
-SMALL = 0.25
+SMALL = 0.125
 
 # REFERENCE.md, written out by hand (not from the model's table): kernel/stride/pad and channels.
 ENCODER = {  # name: (kernel, stride, pad, out)
@@ -113,7 +113,7 @@ def test_correlation_parameters_of_dispnetc(full_models):
 
 
 def test_width_scales_channels_except_correlation_and_predictions():
-    model = DispNetC(SMALL)
+    model = DispNetC(0.25)
     assert model.conv1.out_channels == 16 and model.conv6_1.out_channels == 256
     assert model.deconv1.out_channels == 8 and model.Convolution10.out_channels == 8
     assert model.conv3.in_channels == 81 + 16  # 81 correlation channels never scale
@@ -238,7 +238,7 @@ def test_training_mode_backpropagates_to_trainable_parameters_only():
 @pytest.mark.parametrize("cls, expected", [(DispNetC, 18), (DispNetS, 15)])
 def test_leaky_relu_exactly_where_caffe_has_it(cls, expected):
     """Raw module outputs (hooks) against the blobs: a top is leaky-ReLU'd or left as is."""
-    model = random_small(cls, seed=4).eval()
+    model = random_small(cls, seed=4, width=0.25).eval()
     raw = {}
 
     def hook(module, inputs, output):
@@ -248,7 +248,7 @@ def test_leaky_relu_exactly_where_caffe_has_it(cls, expected):
         module.register_forward_hook(hook)
     torch.manual_seed(5)
     with torch.no_grad():
-        blobs = model.forward_blobs(torch.randn(1, 3, 64, 128), torch.randn(1, 3, 64, 128))
+        blobs = model.forward_blobs(torch.randn(1, 3, 128, 256), torch.randn(1, 3, 128, 256))
     activated = []
     for spec in (e for e in model.LAYER_TABLE if e.type != "Correlation1D"):
         outputs = raw[getattr(model, spec.name)].chunk(len(spec.tops), 0)

@@ -246,6 +246,7 @@ class Trainer:
                 if not finite:
                     if bar is not None:
                         bar.close()
+                    self.save_last(iteration)  # the weights before the bad step are still good
                     terms = {k: float(v.detach()) for k, v in losses.items()}
                     raise TrainingDiverged(
                         f"the loss became non-finite at iteration {iteration} ({terms}); training "

@@ -29,6 +29,8 @@ def test_sets(run: ZoleRun):
 
 def finish_run(run: ZoleRun, argv, report: bool = True) -> int:
     model, result = train_zole(run, argv=argv)
+    if int(os.environ.get("RANK", "0")) != 0:  # rank 0 validates, writes and reports
+        return 0
     if result.stopped_early:
         print(f"stopped at iteration {result.iteration}: {run.out}/last.pt saved; continue with --resume")
         return 130

@@ -1,0 +1,125 @@
+"""Algorithm 1 end to end on tiny data: modes, exact resume, NaN guard, DDP equivalence."""
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from zole.checkpoint import read_checkpoint
+from zole.cli import add_dataclass_arguments
+from zole.config import ZoleConfig
+from zole.training import zole_train
+from zole.training.engine import TrainingDiverged
+from zole.training.zole_train import ZoleRun, resolve_run, train_zole
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _run(argv):
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, ZoleRun)
+    return resolve_run(parser.parse_args(argv))
+
+
+def _weights(path):
+    return read_checkpoint(path)["state_dict"]
+
+
+def test_defaults_are_the_papers():
+    cfg = ZoleRun().zole
+    assert (cfg.iterations, cfg.batch_size, cfg.solver.lr, cfg.zoom, cfg.val_every) == (10_000, 6, 5e-5, 1.5, 500)
+    assert (cfg.graph_weight, cfg.synthetic_weight, cfg.crop) == (1.5, 1.2, (640, 640))
+    cpu = _run(["--preset", "cpu"])
+    assert cpu.zole.solver.lr == 5e-5 and cpu.zole.zoom == 1.5 and cpu.zole.iterations < 10_000
+    assert _run(["--preset", "cpu", "--iterations", "7"]).zole.iterations == 7  # flags beat the preset
+
+
+@pytest.mark.parametrize("mode", ["zole", "zole-s", "dispnetc-80"])
+def test_modes_train_and_write_outputs(tiny_checkpoint, tiny_args, tmp_path, mode):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2", "--mode", mode))
+    model, result = train_zole(run, argv=["test"], progress=False)
+    assert result.iteration == 2 and not result.stopped_early
+    for name in ("config.json", "command.sh", "log.jsonl", "validation.jsonl", "best.pt", "last.pt"):
+        assert (tmp_path / name).is_file(), name
+    rows = [json.loads(line) for line in open(tmp_path / "log.jsonl")]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    assert all(torch.isfinite(torch.tensor(r["loss"])) for r in rows)
+    assert ("graph" in rows[0]) == (mode == "zole")
+    if mode == "dispnetc-80":
+        assert all(r["target_pairs"] == 0 for r in rows)
+    else:
+        assert sum(r["target_pairs"] for r in rows) > 0
+    before, after = _weights(tiny_checkpoint), _weights(tmp_path / "last.pt")
+    assert not torch.equal(before["conv1.weight"], after["conv1.weight"])  # it learned something
+    assert torch.equal(after["deconv5.bias"], torch.zeros_like(after["deconv5.bias"]))  # lr_mult 0
+
+
+def test_resume_is_exact(tiny_checkpoint, tiny_args, tmp_path):
+    straight = _run(tiny_args(tiny_checkpoint, tmp_path / "straight", "--iterations", "4"))
+    train_zole(straight, argv=["test"], progress=False)
+    split = _run(tiny_args(tiny_checkpoint, tmp_path / "split", "--iterations", "4"))
+    _, first = train_zole(split, argv=["test"], stop_after=3, progress=False)
+    assert first.stopped_early and first.iteration == 3
+    _, second = train_zole(_run(tiny_args(tiny_checkpoint, tmp_path / "split", "--iterations", "4", "--resume")),
+                           argv=["test"], progress=False)
+    assert second.iteration == 4
+    a, b = _weights(tmp_path / "straight" / "last.pt"), _weights(tmp_path / "split" / "last.pt")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+    real = zole_train.weighted_l1_loss
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        value = real(*args, **kwargs)
+        return value * float("nan") if calls["n"] == 3 else value
+
+    monkeypatch.setattr(zole_train, "weighted_l1_loss", poisoned)
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "5"))
+    with pytest.raises(TrainingDiverged, match="iteration 2"):
+        train_zole(run, argv=["test"], progress=False)
+    saved = read_checkpoint(tmp_path / "last.pt")
+    assert saved["training_state"]["iteration"] == 2
+    assert all(torch.isfinite(v).all() for v in saved["state_dict"].values())
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_match_one_on_the_same_global_batch(tiny_checkpoint, tiny_args, tmp_path):
+    args = tiny_args(tiny_checkpoint, tmp_path / "one", "--iterations", "2", "--no-report")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run([sys.executable, os.path.join(ROOT, "tools", "train_zole.py"), *args], check=True,
+                   env=env, capture_output=True, timeout=300)
+    args2 = tiny_args(tiny_checkpoint, tmp_path / "two", "--iterations", "2", "--no-report")
+    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                           "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
+                           os.path.join(ROOT, "tools", "train_zole.py"), *args2],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    a, b = _weights(tmp_path / "one" / "last.pt"), _weights(tmp_path / "two" / "last.pt")
+    for key in a:
+        assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-6), key
+    assert not torch.equal(a["conv1.weight"], _weights(tiny_checkpoint)["conv1.weight"])
+
+
+def test_cli_help_and_user_error(tmp_path):
+    tool = os.path.join(ROOT, "tools", "train_zole.py")
+    shown = subprocess.run([sys.executable, tool, "--help"], capture_output=True, text=True, timeout=120)
+    assert shown.returncode == 0 and "--graph-weight" in shown.stdout and "--synthetic-weight" in shown.stdout
+    bad = subprocess.run([sys.executable, tool, "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1

@@ -1,0 +1,180 @@
+"""ONNX export of DispNetC / DispNetS: the bare network and the whole deploy pipeline.
+
+``export_network`` traces the eval forward (``predict_flow1``) with PyTorch's TorchScript
+exporter (``dynamo=False``: the torch.export-based exporter needs ``onnxscript``, which this
+project does not install; the TorchScript one handles the dynamic H x W here once the
+correlation is shape-generic, ``zole.onnx.correlation``). Every weight keeps its state_dict
+name as its initializer name (``conv1.weight``, ``deconv5.bias``, ...): the export runs with
+``keep_initializers_as_inputs=True``, which skips PyTorch's merging of equal-valued
+initializers (all the zero deconvolution biases would otherwise share one tensor), and the
+initializers are then removed from the graph inputs again. ``zole.onnx.weights`` reads them
+back by name.
+
+``export_onnx`` writes either that network (``raw=True``) or ``zole.onnx.pipeline.deploy_model``
+of it, with ``metadata_props`` (``zole.onnx_runtime.META_*``): graph kind, arch, width, mean,
+provenance (the checkpoint metadata, JSON), layout and quantisation. ``export_checkpoint`` is
+``tools/export_onnx.py``: a checkpoint in any format of ``zole.checkpoint.FORMATS`` (default:
+the shipped one) to ``.onnx``, optionally int8-quantised (``zole.onnx.quantize``).
+"""
+from __future__ import annotations
+
+import io
+import json
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Mapping, Optional, Tuple
+
+import numpy as np
+import onnx
+import torch
+from torch import nn
+
+from zole.checkpoint import DEFAULT_CHECKPOINT, atomic_write, load_any
+from zole.inference import adapted_size
+from zole.models import build_model
+from zole.models.dispnet import INPUT_MULTIPLE
+from zole.onnx.correlation import exportable_correlation
+from zole.onnx.pipeline import RESIZE_OPSET, deploy_model
+from zole.onnx_runtime import (DEPLOY_LAYOUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH, META_GRAPH,
+                               META_LAYOUT, META_MEAN, META_PROVENANCE, META_QUANTIZATION,
+                               META_WIDTH, RAW_INPUTS, RAW_LAYOUT, RAW_OUTPUT)
+
+__all__ = ["DEFAULT_OPSET", "TRACE_SIZE", "QUANTIZATION_NONE", "export_network", "export_onnx",
+           "export_checkpoint", "set_metadata"]
+
+# Opset 18: the first with Resize antialias (needed by the deploy pipeline); onnxruntime 1.14+.
+DEFAULT_OPSET = RESIZE_OPSET
+# The dummy input of a dynamic-shape trace: two different multiples of 64, so that a size
+# frozen into the graph by mistake shows up at any other size (the tests run other sizes).
+TRACE_SIZE = (128, 192)
+QUANTIZATION_NONE = "none"
+
+
+def _check_size(size: Optional[Tuple[int, int]], raw: bool) -> Optional[Tuple[int, int]]:
+    if size is None:
+        return None
+    if len(size) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 1
+                             for v in size):
+        raise ValueError(f"a static export size must be two positive ints (H, W), got {size!r}")
+    if raw and (size[0] % INPUT_MULTIPLE or size[1] % INPUT_MULTIPLE):
+        raise ValueError(f"a --raw export takes the network's input, whose H x W must be "
+                         f"multiples of {INPUT_MULTIPLE}; got {size[0]} x {size[1]} (the deploy "
+                         "pipeline, without --raw, takes any size)")
+    return int(size[0]), int(size[1])
+
+
+def _drop_initializer_inputs(model: onnx.ModelProto) -> None:
+    weights = {tensor.name for tensor in model.graph.initializer}
+    kept = [item for item in model.graph.input if item.name not in weights]
+    del model.graph.input[:]
+    model.graph.input.extend(kept)
+
+
+def export_network(model: nn.Module, opset: int = DEFAULT_OPSET,
+                   size: Optional[Tuple[int, int]] = None) -> onnx.ModelProto:
+    """The bare network as ONNX: inputs ``img0``, ``img1`` (N x 3 x H x W preprocessed), output
+    ``predict_flow1`` (N x 1 x H/2 x W/2, negative disparity). Dynamic N, H, W unless ``size``
+    (H, W, multiples of 64) fixes them with N = 1. ``model`` is left in its mode."""
+    size = _check_size(size, raw=True)
+    height, width = size or TRACE_SIZE
+    dummy = tuple(torch.zeros(1, 3, height, width) for _ in RAW_INPUTS)
+    dynamic = None if size else {
+        **{name: {0: "N", 2: "H", 3: "W"} for name in RAW_INPUTS},
+        RAW_OUTPUT: {0: "N", 2: "H_half", 3: "W_half"}}
+    buffer = io.BytesIO()
+    was_training = model.training
+    model.eval()
+    try:
+        with exportable_correlation(model), torch.no_grad(), warnings.catch_warnings():
+            # Expected and harmless: the input checks of DispNetC.forward become constants,
+            # the legacy-exporter notice, and constant folding skipping strided Slices.
+            warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+            warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export")
+            warnings.filterwarnings("ignore", message=".*Constant folding")
+            torch.onnx.export(model, dummy, buffer, dynamo=False, opset_version=int(opset),
+                              input_names=list(RAW_INPUTS), output_names=[RAW_OUTPUT],
+                              dynamic_axes=dynamic, export_params=True,
+                              keep_initializers_as_inputs=True, do_constant_folding=True)
+    finally:
+        model.train(was_training)
+    exported = onnx.load_from_string(buffer.getvalue())
+    _drop_initializer_inputs(exported)
+    return exported
+
+
+def set_metadata(model: onnx.ModelProto, entries: Mapping[str, str]) -> None:
+    """Set (or replace) ``metadata_props`` entries of ``model``."""
+    kept = [prop for prop in model.metadata_props if prop.key not in entries]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    for key, value in entries.items():
+        model.metadata_props.add(key=key, value=str(value))
+
+
+def _mean_of(model: nn.Module) -> np.ndarray:
+    return model.mean.detach().to("cpu", torch.float32).numpy().reshape(1, 3, 1, 1)
+
+
+def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_OPSET,
+                size: Optional[Tuple[int, int]] = None,
+                metadata: Optional[Mapping[str, object]] = None) -> Path:
+    """Write ``model`` as ONNX to ``path`` (atomically) and check it with onnx.checker.
+
+    ``raw``: the bare network (``export_network``); otherwise the deploy pipeline (any H x W
+    uint8 NHWC pair -> positive disparity N x H x W, ``zole.onnx.pipeline``). ``size``: (H, W)
+    for a static-shape export (batch 1). ``metadata``: provenance, stored as JSON.
+    """
+    size = _check_size(size, raw)
+    if not raw and opset < RESIZE_OPSET:
+        raise ValueError(f"the deploy pipeline needs opset >= {RESIZE_OPSET} (Resize "
+                         f"antialias), got {opset}; use raw=True (--raw) for older runtimes")
+    network_size = size if raw or size is None else adapted_size(*size)
+    network = export_network(model, opset, network_size)
+    exported = network if raw else deploy_model(network, _mean_of(model), size)
+    mean = [float(value) for value in _mean_of(model).reshape(-1)]
+    set_metadata(exported, {
+        META_GRAPH: GRAPH_RAW if raw else GRAPH_DEPLOY,
+        META_ARCH: model.arch,
+        META_WIDTH: json.dumps(float(model.width)),
+        META_MEAN: json.dumps(mean),
+        META_PROVENANCE: json.dumps(dict(metadata or {}), sort_keys=True),
+        META_LAYOUT: RAW_LAYOUT if raw else DEPLOY_LAYOUT,
+        META_QUANTIZATION: QUANTIZATION_NONE,
+    })
+    exported.producer_name = "zole"
+    onnx.checker.check_model(exported)
+    path = Path(path)
+    with atomic_write(path) as temporary:
+        onnx.save(exported, str(temporary))
+    return path
+
+
+def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: int = DEFAULT_OPSET,
+                      size: Optional[Tuple[int, int]] = None, quantize: Optional[str] = None,
+                      calibration_pairs: Optional[int] = None) -> Path:
+    """``tools/export_onnx.py``: the checkpoint (default ``DEFAULT_CHECKPOINT``, any format of
+    ``zole.checkpoint.FORMATS``) exported to ``output``; ``quantize="int8"`` adds static QDQ
+    quantisation calibrated on ``calibration_pairs`` PhoneStereo("train") pairs."""
+    output = Path(output)
+    if output.suffix.lower() != ".onnx":
+        raise ValueError(f"{output}: the output of an ONNX export must end in .onnx")
+    if quantize not in (None, QUANTIZATION_NONE, "int8"):
+        raise ValueError(f"quantize must be 'int8' or None, got {quantize!r}")
+    checkpoint = DEFAULT_CHECKPOINT if checkpoint is None else Path(checkpoint)
+    if not Path(checkpoint).is_file():
+        raise FileNotFoundError(f"checkpoint not found: {checkpoint}"
+                                + (" (the shipped model is written by the training; pass "
+                                   "--checkpoint)" if checkpoint == DEFAULT_CHECKPOINT else ""))
+    state_dict, config, provenance = load_any(checkpoint)
+    model = build_model(config["arch"], width=config["width"])
+    model.load_state_dict(state_dict)
+    provenance = {**provenance, "exported_from": Path(checkpoint).name}
+    if quantize in (None, QUANTIZATION_NONE):
+        return export_onnx(model, output, raw=raw, opset=opset, size=size, metadata=provenance)
+    from zole.onnx.quantize import DEFAULT_CALIBRATION_PAIRS, quantize_int8
+    with tempfile.TemporaryDirectory(prefix="zole_onnx_") as folder:
+        float_model = export_onnx(model, Path(folder) / "float32.onnx", raw=raw, opset=opset,
+                                  size=size, metadata=provenance)
+        pairs = DEFAULT_CALIBRATION_PAIRS if calibration_pairs is None else calibration_pairs
+        return quantize_int8(float_model, output, calibration_pairs=pairs)

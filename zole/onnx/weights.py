@@ -1,0 +1,118 @@
+"""An exported (or elsewhere edited / quantised) ONNX model back into a zole state_dict.
+
+``read_onnx_weights(path)`` -> ``(state_dict, config, metadata)`` as every reader of
+``zole.checkpoint.FORMATS`` returns. The config (arch, width), the mean and the provenance
+come from ``metadata_props`` (``zole.onnx_runtime.META_*``, written by ``zole.onnx.export``);
+each state_dict tensor is the initializer of the same name, which the export keeps stable.
+
+A statically quantised model (``onnxruntime.quantization``, QDQ format) has no float
+initializer ``conv1.weight`` but ``conv1.weight_quantized`` read through a DequantizeLinear
+node; such a key is read as that node computes it, ``(q - zero_point) x scale`` per output
+channel (``axis``), so a quantised model comes back as the float model it runs.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Dict, Tuple
+
+import numpy as np
+import onnx
+import torch
+from google.protobuf.message import DecodeError
+from onnx import numpy_helper
+
+from zole.checkpoint import CheckpointError, Loaded
+from zole.models import build_model
+from zole.onnx.pipeline import MEAN_INITIALIZER
+from zole.onnx_runtime import META_ARCH, META_MEAN, META_PROVENANCE, META_WIDTH
+
+__all__ = ["QUANTIZED_SUFFIX", "read_onnx_weights"]
+
+# onnxruntime.quantization names the int8 copy of initializer X "X_quantized".
+QUANTIZED_SUFFIX = "_quantized"
+
+
+def _load(path: Path) -> onnx.ModelProto:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such ONNX model file")
+    try:
+        return onnx.load(str(path))
+    except (DecodeError, ValueError, RuntimeError, OSError) as error:
+        raise CheckpointError(f"{path}: not a readable ONNX model ({type(error).__name__}: "
+                              f"{str(error)[:200]})") from None
+
+
+def _metadata(model: onnx.ModelProto, path: Path) -> Tuple[dict, list, dict]:
+    props = {prop.key: prop.value for prop in model.metadata_props}
+    missing = [key for key in (META_ARCH, META_WIDTH, META_MEAN) if key not in props]
+    if missing:
+        raise CheckpointError(f"{path}: ONNX metadata_props lack {missing}; only models written "
+                              "by zole (tools/export_onnx.py) carry the model config")
+    try:
+        width = json.loads(props[META_WIDTH])
+        mean = json.loads(props[META_MEAN])
+        provenance = json.loads(props.get(META_PROVENANCE, "{}"))
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{path}: ONNX metadata is not valid JSON ({error})") from None
+    if isinstance(width, bool) or not isinstance(width, (int, float)):
+        raise CheckpointError(f"{path}: metadata {META_WIDTH} is {width!r}, not a number")
+    if not (isinstance(mean, list) and len(mean) == 3
+            and all(isinstance(v, (int, float)) for v in mean)):
+        raise CheckpointError(f"{path}: metadata {META_MEAN} is {mean!r}, not 3 numbers")
+    if not isinstance(provenance, dict):
+        raise CheckpointError(f"{path}: metadata {META_PROVENANCE} is not a JSON object")
+    return {"arch": props[META_ARCH], "width": float(width)}, mean, provenance
+
+
+def _dequantized(model: onnx.ModelProto, arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """``X`` -> DequantizeLinear(X_quantized, scale, zero_point) for every such node whose
+    inputs are all initializers."""
+    found = {}
+    for node in model.graph.node:
+        if node.op_type != "DequantizeLinear" or not node.input[0].endswith(QUANTIZED_SUFFIX):
+            continue
+        if not all(name in arrays for name in node.input if name):
+            continue
+        values = arrays[node.input[0]].astype(np.float64)
+        scale = arrays[node.input[1]].astype(np.float64)
+        zero = (arrays[node.input[2]].astype(np.float64) if len(node.input) > 2 and node.input[2]
+                else np.zeros_like(scale))
+        axis = next((attr.i for attr in node.attribute if attr.name == "axis"), 1)
+        if scale.ndim == 1 and values.ndim > 1:  # per channel along ``axis``
+            shape = [1] * values.ndim
+            shape[axis] = -1
+            scale, zero = scale.reshape(shape), zero.reshape(shape)
+        found[node.input[0][: -len(QUANTIZED_SUFFIX)]] = ((values - zero) * scale).astype(
+            np.float32)
+    return found
+
+
+def read_onnx_weights(path) -> Loaded:
+    """``(state_dict, config, metadata)`` of a zole ``.onnx`` model (see the module docstring).
+    The state_dict is not checked against the model here; ``zole.checkpoint`` does that."""
+    path = Path(path)
+    model = _load(path)
+    config, mean, provenance = _metadata(model, path)
+    arrays = {tensor.name: numpy_helper.to_array(tensor) for tensor in model.graph.initializer}
+    dequantized = _dequantized(model, arrays)
+    try:
+        with torch.device("meta"):  # names and shapes only, no 38 M-parameter initialisation
+            expected = build_model(config["arch"], width=config["width"]).state_dict()
+    except ValueError as error:
+        raise CheckpointError(f"{path}: metadata config {config} does not build a model "
+                              f"({error})") from None
+    state_dict = {}
+    for key in expected:
+        if key == MEAN_INITIALIZER:
+            continue
+        array = arrays.get(key, dequantized.get(key))
+        if array is not None:
+            state_dict[key] = torch.from_numpy(np.array(array, copy=True))
+    stored_mean = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
+    if MEAN_INITIALIZER in arrays and not np.array_equal(
+            arrays[MEAN_INITIALIZER].reshape(1, 3, 1, 1), stored_mean):
+        raise CheckpointError(f"{path}: metadata {META_MEAN} {mean} disagrees with the graph's "
+                              f"mean initializer {arrays[MEAN_INITIALIZER].reshape(-1).tolist()}")
+    state_dict[MEAN_INITIALIZER] = torch.from_numpy(stored_mean)
+    return state_dict, config, provenance
