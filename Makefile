@@ -18,7 +18,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q tests
 
 demo: $(STAMP)
-	$(PY) tools/demo.py
+	$(PY) tools/train_zole.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_layers.py

@@ -84,9 +84,11 @@ class OnnxModelError(ValueError):
     """A file that is not a zole deploy model onnxruntime can run."""
 
 
-def session_options(threads: Optional[int] = None, profile: bool = False) -> ort.SessionOptions:
+def session_options(threads: Optional[int] = None, profile: Optional[str] = None
+                    ) -> ort.SessionOptions:
     """Options of every zole session: all graph optimisations, ``threads`` intra-op threads
-    (None: onnxruntime's default, one per core), sequential execution (the net is a chain)."""
+    (None: onnxruntime's default, one per core), sequential execution (the net is a chain).
+    ``profile``: path prefix of onnxruntime's per-operator JSON profile (None: no profiling)."""
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -95,7 +97,9 @@ def session_options(threads: Optional[int] = None, profile: bool = False) -> ort
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
         options.intra_op_num_threads = threads
-    options.enable_profiling = bool(profile)
+    if profile is not None:
+        options.enable_profiling = True
+        options.profile_file_prefix = os.fspath(profile)
     options.log_severity_level = 3  # errors only: no optimiser chatter on the console
     return options
 
@@ -119,10 +123,11 @@ class StereoSession:
     """An onnxruntime session of a zole deploy model (see the module docstring).
 
     ``path``: the ``.onnx`` file; ``threads``: intra-op threads (None = onnxruntime default);
-    ``profile``: write onnxruntime's per-operator profile (``end_profiling`` returns its path).
+    ``profile``: path prefix of onnxruntime's per-operator profile (``end_profiling`` writes it
+    and returns its path).
     """
 
-    def __init__(self, path, threads: Optional[int] = None, profile: bool = False):
+    def __init__(self, path, threads: Optional[int] = None, profile: Optional[str] = None):
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"ONNX model not found: {self.path}")

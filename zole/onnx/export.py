@@ -35,6 +35,7 @@ from zole.inference import adapted_size
 from zole.models import build_model
 from zole.models.dispnet import INPUT_MULTIPLE
 from zole.onnx.correlation import exportable_correlation
+from zole.onnx.optimize import optimize_for_cpu
 from zole.onnx.pipeline import RESIZE_OPSET, deploy_model
 from zole.onnx_runtime import (DEPLOY_LAYOUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH, META_GRAPH,
                                META_LAYOUT, META_MEAN, META_PROVENANCE, META_QUANTIZATION,
@@ -72,10 +73,12 @@ def _drop_initializer_inputs(model: onnx.ModelProto) -> None:
 
 
 def export_network(model: nn.Module, opset: int = DEFAULT_OPSET,
-                   size: Optional[Tuple[int, int]] = None) -> onnx.ModelProto:
+                   size: Optional[Tuple[int, int]] = None,
+                   optimize: bool = True) -> onnx.ModelProto:
     """The bare network as ONNX: inputs ``img0``, ``img1`` (N x 3 x H x W preprocessed), output
     ``predict_flow1`` (N x 1 x H/2 x W/2, negative disparity). Dynamic N, H, W unless ``size``
-    (H, W, multiples of 64) fixes them with N = 1. ``model`` is left in its mode."""
+    (H, W, multiples of 64) fixes them with N = 1. ``optimize``: the exact rewrites of
+    ``zole.onnx.optimize`` for onnxruntime's CPU kernels. ``model`` is left in its mode."""
     size = _check_size(size, raw=True)
     height, width = size or TRACE_SIZE
     dummy = tuple(torch.zeros(1, 3, height, width) for _ in RAW_INPUTS)
@@ -100,6 +103,8 @@ def export_network(model: nn.Module, opset: int = DEFAULT_OPSET,
         model.train(was_training)
     exported = onnx.load_from_string(buffer.getvalue())
     _drop_initializer_inputs(exported)
+    if optimize:
+        optimize_for_cpu(exported)
     return exported
 
 
@@ -118,19 +123,20 @@ def _mean_of(model: nn.Module) -> np.ndarray:
 
 def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_OPSET,
                 size: Optional[Tuple[int, int]] = None,
-                metadata: Optional[Mapping[str, object]] = None) -> Path:
+                metadata: Optional[Mapping[str, object]] = None, optimize: bool = True) -> Path:
     """Write ``model`` as ONNX to ``path`` (atomically) and check it with onnx.checker.
 
     ``raw``: the bare network (``export_network``); otherwise the deploy pipeline (any H x W
     uint8 NHWC pair -> positive disparity N x H x W, ``zole.onnx.pipeline``). ``size``: (H, W)
     for a static-shape export (batch 1). ``metadata``: provenance, stored as JSON.
+    ``optimize``: see ``export_network``.
     """
     size = _check_size(size, raw)
     if not raw and opset < RESIZE_OPSET:
         raise ValueError(f"the deploy pipeline needs opset >= {RESIZE_OPSET} (Resize "
                          f"antialias), got {opset}; use raw=True (--raw) for older runtimes")
     network_size = size if raw or size is None else adapted_size(*size)
-    network = export_network(model, opset, network_size)
+    network = export_network(model, opset, network_size, optimize)
     exported = network if raw else deploy_model(network, _mean_of(model), size)
     mean = [float(value) for value in _mean_of(model).reshape(-1)]
     set_metadata(exported, {

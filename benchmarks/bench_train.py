@@ -1,0 +1,74 @@
+#!/usr/bin/env python
+"""Seconds per iteration of Algorithm 1 (`zole`) vs fine-tuning on synthetic pairs only
+(`dispnetc-80`) at the same batch, half of it target pairs (issue target: ratio <= 1.5).
+
+The only extra work of a target pair over a synthetic pair is the zoomed forward (eq. 1,
+no gradient) and the graph Laplacian term. Medians of several iterations in one run.
+
+    python benchmarks/bench_train.py [--width 0.25] [--crop 256] [--batch 4] [--iterations 6]
+"""
+import argparse
+import statistics
+import time
+
+import torch
+
+from zole.models import build_model
+from zole.training.engine import Distributed
+from zole.training.stream import BatchStream
+from zole.training.zole_train import ZoleRun, make_step
+from zole.data import InMemoryCache, MixedStereo, PhoneStereo, SyntheticStereo
+import dataclasses
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--width", type=float, default=0.25)
+    parser.add_argument("--crop", type=int, default=256)
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--iterations", type=int, default=6)
+    parser.add_argument("--threads", type=int, default=0)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = build_model("DispNetC", args.width)
+    size = (args.crop, args.crop)
+    # a batch of exactly half target pairs: alternate target / synthetic in the list
+    target = InMemoryCache(PhoneStereo("train", num_pairs=args.batch, height=args.crop, width=args.crop))
+    synthetic = InMemoryCache(SyntheticStereo(args.batch, args.crop, args.crop))
+
+    class Alternating(MixedStereo):
+        def _shuffle(self, epoch):
+            import numpy as np
+            n = self.num_target
+            return np.ravel(np.stack([np.arange(n), n + np.arange(n)], 1))
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=0)
+    rows = {}
+    for mode in ("dispnetc-80", "zole"):
+        run = ZoleRun()
+        run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, mode=mode, crop=size, batch_size=args.batch))
+        data = synthetic if mode == "dispnetc-80" else Alternating(target, synthetic)
+        stream = BatchStream(data, args.batch, 0, shuffle=False)
+        step = make_step(run, model, model, stream, Distributed())
+        times = []
+        for it in range(args.iterations + 1):
+            began = time.perf_counter()
+            loss = step(it % 2)["loss"]
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            if it:  # the first is warm-up
+                times.append(time.perf_counter() - began)
+        rows[mode] = statistics.median(times)
+    print(f"DispNetC width {args.width}, batch {args.batch} of {args.crop}x{args.crop} "
+          f"(zole: half target pairs), median of {args.iterations} iterations, {torch.get_num_threads()} threads")
+    print(f"{'mode':<14}{'s/iteration':>12}")
+    for mode, seconds in rows.items():
+        print(f"{mode:<14}{seconds:>12.3f}")
+    print(f"ratio zole / dispnetc-80: {rows['zole'] / rows['dispnetc-80']:.2f} (target <= 1.5)")
+
+
+if __name__ == "__main__":
+    main()

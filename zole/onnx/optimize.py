@@ -1,0 +1,201 @@
+"""Exact rewrites of the exported network for onnxruntime's CPU kernels.
+
+onnxruntime (MLAS) runs a convolution fastest in its blocked NCHWc layout, which it picks only
+when the channel counts are multiples of its block (16 with AVX-512, 8 with AVX2), and its
+ConvTranspose is a slower GEMM + col2im. DispNetC hits both: every iconv layer reads
+``[skip, deconvN, upsampled_flow]`` with one extra flow channel (97, 193, 385, 769, 1025
+channels), and ten deconvolutions upsample by 2. Profiled on this machine (width 1.0, 512 x
+512, one thread, CPU time), the two rewrites below take the network from 1.02 s to 0.91 s
+(PyTorch eager: 1.07 s); ``benchmarks/bench_onnx.py`` measures them.
+
+Both are exact up to float rounding, and both keep every weight as the initializer of its
+state_dict name: the rearranged weights are computed in the graph (Slice, Gather, Transpose,
+Reshape of the initializer), which onnxruntime folds into constants when the session starts.
+So ``zole.onnx.weights`` reads the weights back unchanged.
+
+``split_thin_concat_inputs``: a Conv on ``Concat(parts)`` whose trailing parts are thinner than
+a block while the leading parts fill whole blocks is computed as
+``Conv(Concat(leading), W[:, :c]) + Conv(Concat(trailing), W[:, c:])`` (bias on the first).
+
+``subpixel_deconvolutions``: a ConvTranspose of kernel 4, stride 2, pad 1 (every Deconvolution
+of the release) is four 2 x 2 convolutions, one per output phase, evaluated as one Conv with
+4 Cout outputs on the input padded by 1, whose phases are cropped and interleaved
+(DepthToSpace, DCR). With ``w[ci, co, ky, kx]`` the deconvolution weight, output pixel
+``(2i + a, 2j + b)`` sums ``x[i - 1 + a + r, j - 1 + b + s] w[ci, co, 3 - a - 2r, 3 - b - 2s]``
+over r, s in {0, 1}: phase (a, b) is a 2 x 2 convolution with kernel rows ``(3 - a, 1 - a)`` and
+columns ``(3 - b, 1 - b)``, read at row offset a and column offset b of the padded conv's
+(H + 1) x (W + 1) output.
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Optional
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+__all__ = ["NCHWC_BLOCK", "optimize_for_cpu", "split_thin_concat_inputs",
+           "subpixel_deconvolutions"]
+
+# MLAS's NCHWc block is 16 floats with AVX-512 and 8 with AVX2; a multiple of 16 suits both.
+NCHWC_BLOCK = 16
+_INT64_MAX = np.iinfo(np.int64).max
+# Ops that keep the channel count of their first input (for the channel bookkeeping).
+_CHANNEL_PRESERVING = ("LeakyRelu", "Relu", "Div", "Mul", "Identity")
+
+
+def _attributes(node: onnx.NodeProto) -> Dict[str, object]:
+    return {attr.name: helper.get_attribute_value(attr) for attr in node.attribute}
+
+
+class _Rewriter:
+    """Rebuilds the node list of a graph; ``constant`` and ``node`` append, with names
+    prefixed by the node being rewritten."""
+
+    def __init__(self, model: onnx.ModelProto):
+        self.graph = model.graph
+        self.weights = {tensor.name: numpy_helper.to_array(tensor)
+                        for tensor in model.graph.initializer}
+        self.producers = {output: node for node in model.graph.node for output in node.output}
+        self.nodes: List[onnx.NodeProto] = []
+        self.prefix = ""
+
+    def constant(self, name: str, value) -> str:
+        output = self.prefix + name
+        self.nodes.append(helper.make_node("Constant", [], [output], name=output,
+                                           value=numpy_helper.from_array(np.asarray(value))))
+        return output
+
+    def node(self, op_type: str, inputs, name: str, outputs=None, **attributes) -> str:
+        outputs = list(outputs) if outputs is not None else [self.prefix + name]
+        self.nodes.append(helper.make_node(op_type, list(inputs), outputs,
+                                           name=self.prefix + name, **attributes))
+        return outputs[0]
+
+    def channels(self, tensor: str) -> Optional[int]:
+        """Channel count of ``tensor`` from the weights that produce it (None if unknown)."""
+        node = self.producers.get(tensor)
+        if node is None:
+            return None
+        weight = self.weights.get(node.input[1]) if len(node.input) > 1 else None
+        if node.op_type == "Conv" and weight is not None:
+            return int(weight.shape[0])
+        if node.op_type == "ConvTranspose" and weight is not None:
+            return int(weight.shape[1]) * int(_attributes(node).get("group", 1))
+        if node.op_type in _CHANNEL_PRESERVING:
+            return self.channels(node.input[0])
+        if node.op_type == "Concat" and _attributes(node).get("axis") == 1:
+            parts = [self.channels(name) for name in node.input]
+            return None if None in parts else sum(parts)
+        return None
+
+    def finish(self) -> None:
+        del self.graph.node[:]
+        self.graph.node.extend(self.nodes)
+
+
+def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> int:
+    """Rewrite in place (see the module docstring); returns the number of Convs rewritten."""
+    rewriter = _Rewriter(model)
+    count = 0
+    for node in model.graph.node:
+        source = rewriter.producers.get(node.input[0]) if node.op_type == "Conv" else None
+        weight = rewriter.weights.get(node.input[1]) if source is not None else None
+        if (weight is None or source.op_type != "Concat" or _attributes(source).get("axis") != 1
+                or _attributes(node).get("group", 1) != 1 or weight.shape[1] % block == 0):
+            rewriter.nodes.append(node)
+            continue
+        parts = list(source.input)
+        sizes = [rewriter.channels(name) for name in parts]
+        if None in sizes and sizes.count(None) == 1:  # e.g. corr: the rest of W's channels
+            sizes[sizes.index(None)] = int(weight.shape[1]) - sum(s for s in sizes if s)
+        keep = len(parts)
+        while keep > 0 and sizes[keep - 1] is not None and sizes[keep - 1] < block:
+            keep -= 1
+        leading = sum(sizes[:keep]) if None not in sizes[:keep] else None
+        if keep in (0, len(parts)) or leading is None or leading % block:
+            rewriter.nodes.append(node)
+            continue
+        rewriter.prefix = node.name + "/blocked/"
+        attributes = _attributes(node)
+        one = rewriter.constant("axis", np.array([1], np.int64))
+        cut = rewriter.constant("cut", np.array([leading], np.int64))
+        wide = rewriter.node("Concat", parts[:keep], "wide_input", axis=1)
+        thin = (parts[keep] if len(parts) - keep == 1
+                else rewriter.node("Concat", parts[keep:], "thin_input", axis=1))
+        wide_weight = rewriter.node("Slice", [node.input[1], rewriter.constant(
+            "zero", np.array([0], np.int64)), cut, one], "wide_weight")
+        thin_weight = rewriter.node("Slice", [node.input[1], cut, rewriter.constant(
+            "end", np.array([weight.shape[1]], np.int64)), one], "thin_weight")
+        wide_out = rewriter.node("Conv", [wide, wide_weight] + list(node.input[2:]), "wide_conv",
+                                 **attributes)
+        thin_out = rewriter.node("Conv", [thin, thin_weight], "thin_conv", **attributes)
+        rewriter.node("Add", [wide_out, thin_out], "sum", outputs=node.output)
+        count += 1
+    rewriter.finish()
+    return count
+
+
+def _is_release_deconvolution(node: onnx.NodeProto, weight: Optional[np.ndarray]) -> bool:
+    attributes = _attributes(node)
+    return (node.op_type == "ConvTranspose" and weight is not None and weight.ndim == 4
+            and tuple(weight.shape[2:]) == (4, 4)
+            and list(attributes.get("strides", [1, 1])) == [2, 2]
+            and list(attributes.get("pads", [0, 0, 0, 0])) == [1, 1, 1, 1]
+            and attributes.get("group", 1) == 1
+            and list(attributes.get("dilations", [1, 1])) == [1, 1]
+            and not any(attributes.get("output_padding", [0, 0]))
+            and "output_shape" not in attributes
+            and attributes.get("auto_pad", b"NOTSET") in (b"NOTSET", "NOTSET"))
+
+
+def subpixel_deconvolutions(model: onnx.ModelProto) -> int:
+    """Rewrite in place (see the module docstring); returns the number of ConvTransposes."""
+    rewriter = _Rewriter(model)
+    count = 0
+    for node in model.graph.node:
+        weight = rewriter.weights.get(node.input[1]) if node.op_type == "ConvTranspose" else None
+        if not _is_release_deconvolution(node, weight):
+            rewriter.nodes.append(node)
+            continue
+        rewriter.prefix = node.name + "/subpixel/"
+        c_in, c_out = int(weight.shape[0]), int(weight.shape[1])
+        # taps[a, r] = 3 - a - 2r: the kernel rows (and columns) of phase a.
+        taps = rewriter.constant("taps", np.array([[3, 1], [2, 0]], np.int64))
+        rows = rewriter.node("Gather", [node.input[1], taps], "weight_rows", axis=2)
+        phases = rewriter.node("Gather", [rows, taps], "weight_phases", axis=4)
+        # ci, co, a, r, b, s -> a, b, co, ci, r, s -> (4 co) x ci x 2 x 2, phase-major
+        ordered = rewriter.node("Transpose", [phases], "weight_ordered", perm=[2, 4, 1, 0, 3, 5])
+        conv_weight = rewriter.node("Reshape", [ordered, rewriter.constant(
+            "weight_shape", np.array([4 * c_out, c_in, 2, 2], np.int64))], "weight")
+        inputs = [node.input[0], conv_weight]
+        if len(node.input) > 2 and node.input[2]:
+            inputs.append(rewriter.node("Tile", [node.input[2], rewriter.constant(
+                "repeats", np.array([4], np.int64))], "bias"))
+        padded = rewriter.node("Conv", inputs, "conv", kernel_shape=[2, 2], pads=[1, 1, 1, 1])
+        axes = rewriter.constant("axes", np.array([1, 2, 3], np.int64))
+        crops = []
+        for a in (0, 1):
+            for b in (0, 1):
+                phase = 2 * a + b
+                starts = rewriter.constant(f"starts{phase}",
+                                           np.array([phase * c_out, a, b], np.int64))
+                # phase a reads rows a .. a + H - 1 of the H + 1 rows
+                ends = rewriter.constant(f"ends{phase}", np.array(
+                    [(phase + 1) * c_out, -1 if a == 0 else _INT64_MAX,
+                     -1 if b == 0 else _INT64_MAX], np.int64))
+                crops.append(rewriter.node("Slice", [padded, starts, ends, axes],
+                                           f"phase{phase}"))
+        stacked = rewriter.node("Concat", crops, "phases", axis=1)
+        rewriter.node("DepthToSpace", [stacked], "interleave", outputs=node.output,
+                      blocksize=2, mode="DCR")
+        count += 1
+    rewriter.finish()
+    return count
+
+
+def optimize_for_cpu(model: onnx.ModelProto) -> Dict[str, int]:
+    """Both rewrites, in place (the channel split first: it reads the ConvTranspose weights
+    that give the flow's single channel). Returns how many nodes each rewrote."""
+    return {"split_thin_concat_inputs": split_thin_concat_inputs(model),
+            "subpixel_deconvolutions": subpixel_deconvolutions(model)}
