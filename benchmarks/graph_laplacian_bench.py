@@ -34,6 +34,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 
 import torch
 import torch.nn.functional as F
@@ -210,17 +211,22 @@ def _peak_extra_mb(case, inputs, device):
 
 
 def _once(fn):
-    """Seconds of one call of ``fn`` (no warm-up)."""
-    return median_time(fn, repeats=1, warmup=0)
+    """(wall, CPU) seconds of one call of ``fn`` (no warm-up). CPU time of this process does not
+    count the time the scheduler gives to other processes on a shared machine."""
+    cpu = time.process_time()
+    wall = median_time(fn, repeats=1, warmup=0)
+    return wall, time.process_time() - cpu
 
 
 def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
-    """Rows (dicts: name, shape, fwd_ms, fwd_bwd_ms, peak_extra_mem_mb, runs, vs_yardstick).
+    """Rows (dicts: name, shape, fwd_ms, fwd_bwd_ms, peak_extra_mem_mb, runs, vs_yardstick,
+    vs_yardstick_cpu).
 
     fwd: the loss under torch.no_grad(); fwd_bwd: the loss with pred requiring a gradient, then
     backward (graph building included in both). vs_yardstick: median over rounds of this case's
-    fwd_bwd over the yardstick's, both timed in the same round (rounds alternate the cases, so a
-    change of the machine's load affects both sides of a ratio alike). The reference row (one run
+    fwd_bwd wall time over the yardstick's, both timed in the same round (rounds alternate the
+    cases, so a change of the machine's load affects both sides of a ratio alike);
+    vs_yardstick_cpu: the same with this process's CPU time. The reference row (one run
     on 25 patches) also carries full_batch_estimate_s: its time scaled to the batch's patches.
     """
     device = torch.device(device)
@@ -243,12 +249,17 @@ def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
         rounds.append((_once(lambda: _yardstick_fwd_bwd(model, left, right)),
                        _once(lambda: _graph_fwd_bwd(scene)),
                        _once(lambda: _graph_fwd_bwd(noise))))
-    yardstick_fwd_bwd = statistics.median(r[0] for r in rounds)
+    yardstick_fwd_bwd = statistics.median(r[0][0] for r in rounds)
+
+    def versus(case):  # median over rounds of (case / yardstick), wall and CPU time
+        return tuple(statistics.median(r[case][kind] / r[0][kind] for r in rounds) for kind in (0, 1))
+
+    scene_vs, noise_vs = versus(1), versus(2)
 
     # The dense reference on a few patches only: it is a Python loop over patches.
     small = synthetic_scene(1, 100, 100, device=device)
     pred = small[0].detach().requires_grad_(True)
-    reference_s = _once(lambda: graph_laplacian_reference(pred, *small[1:]).backward())
+    reference_s = _once(lambda: graph_laplacian_reference(pred, *small[1:]).backward())[0]
     patches = (small[0].shape[2] // 20) * (small[0].shape[3] // 20)
 
     def peak(case, inputs):
@@ -257,17 +268,17 @@ def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
     return [
         dict(name="fast, synthetic scene", shape=_shape_text(scene[0]), runs=repeats,
              fwd_ms=scene_fwd * 1e3, fwd_bwd_ms=scene_fwd_bwd * 1e3, peak_extra_mem_mb=peak("graph", scene),
-             vs_yardstick=statistics.median(r[1] / r[0] for r in rounds)),
+             vs_yardstick=scene_vs[0], vs_yardstick_cpu=scene_vs[1]),
         dict(name="fast, uniform noise (worst case)", shape=_shape_text(noise[0]), runs=heavy,
-             fwd_ms=noise_fwd * 1e3, fwd_bwd_ms=statistics.median(r[2] for r in rounds) * 1e3,
-             peak_extra_mem_mb=peak("graph", noise), vs_yardstick=statistics.median(r[2] / r[0] for r in rounds)),
+             fwd_ms=noise_fwd * 1e3, fwd_bwd_ms=statistics.median(r[2][0] for r in rounds) * 1e3,
+             peak_extra_mem_mb=peak("graph", noise), vs_yardstick=noise_vs[0], vs_yardstick_cpu=noise_vs[1]),
         dict(name=f"reference (dense L), {patches} patches", shape=_shape_text(small[0]), runs=1,
              fwd_ms=None, fwd_bwd_ms=reference_s * 1e3, peak_extra_mem_mb=None,
-             vs_yardstick=reference_s / yardstick_fwd_bwd,
+             vs_yardstick=reference_s / yardstick_fwd_bwd, vs_yardstick_cpu=None,
              full_batch_estimate_s=reference_s * (batch * (height // 20) * (width // 20)) / patches),
         dict(name="DispNetC encoder yardstick", shape=f"{_shape_text(left)} x2", runs=heavy,
              fwd_ms=yardstick_fwd * 1e3, fwd_bwd_ms=yardstick_fwd_bwd * 1e3,
-             peak_extra_mem_mb=peak("yardstick", (left, right)), vs_yardstick=1.0),
+             peak_extra_mem_mb=peak("yardstick", (left, right)), vs_yardstick=1.0, vs_yardstick_cpu=1.0),
     ]
 
 
@@ -294,13 +305,14 @@ def main():
     print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {os.getloadavg()[0]:.1f}{' (quick sizes)' if args.quick else ''}\n")
     rows = bench_graph_laplacian(args.repeats, args.quick, args.device, memory=not args.no_memory)
-    header = f"{'case':<36} {'shape':<20} {'runs':>4} {'fwd ms':>10} {'fwd+bwd ms':>11} {'peak extra MB':>14} {'vs yardstick':>13}"
+    header = (f"{'case':<36} {'shape':<20} {'runs':>4} {'fwd ms':>10} {'fwd+bwd ms':>11} {'peak extra MB':>14} "
+              f"{'vs yardstick':>13} {'(CPU time)':>11}")
     print(header)
     print("-" * len(header))
     for r in rows:
         print(f"{r['name']:<36} {r['shape']:<20} {r['runs']:>4} {_format(r['fwd_ms'], '{:.0f}'):>10} "
               f"{_format(r['fwd_bwd_ms'], '{:.0f}'):>11} {_format(r['peak_extra_mem_mb'], '{:.0f}'):>14} "
-              f"{_format(r['vs_yardstick'], '{:.1%}'):>13}")
+              f"{_format(r['vs_yardstick'], '{:.1%}'):>13} {_format(r['vs_yardstick_cpu'], '{:.1%}'):>11}")
     reference = next(r for r in rows if "full_batch_estimate_s" in r)
     print(f"\nreference extrapolated to the full batch: {reference['full_batch_estimate_s']:.0f} s "
           f"(target for the fast path: fwd+bwd <= 10 % of the yardstick, peak extra memory < 1024 MB)")

@@ -74,7 +74,7 @@ LUMA_BGR = (0.114, 0.587, 0.299)
 _NEAR_RADIUS = 2
 _SEED_VERTICES = 2
 # Patches per chunk: keeps each offset's temporaries at a few MiB (cache-sized, peak memory low).
-_CHUNK_PATCHES = 1024
+_CHUNK_PATCHES = 512
 # Dense rows (vertices) per chunk when computing exact k-th nearest distances.
 _CHUNK_ROWS = 1024
 
@@ -226,16 +226,17 @@ def _patch_last(tiles, patch_size):
     return tiles.transpose(1, 2).contiguous().view(c, patch_size, patch_size, n)
 
 
-def _pair_d2(feats_a, feats_b, alpha_l2):
-    """d^2 for paired vertices: ((q_left + q_curr) + q_fine) + alpha * l^2, q_k = (f_k(a) - f_k(b))^2.
+def _pair_d2_(diff, alpha_l2):
+    """d^2 for paired vertices from their exemplar differences, in place: 3 x ... -> ... (diff[0]).
 
-    feats_a, feats_b: 3 x ... exemplar values (broadcastable). The fixed order of additions makes
-    the result bitwise identical wherever it is evaluated (near planes, dense rows, sweep).
+    diff[k] = f_k(a) - f_k(b) (k = left, curr, fine) is consumed; the result is
+    ((q_left + q_curr) + q_fine) + alpha * l^2 with q_k = diff[k]^2, in diff[0]'s memory. Every
+    code path (near planes, dense rows, sweep) calls this, so the same pair gives the same bits.
     """
-    q = feats_a - feats_b
-    q.mul_(q)
-    d2 = q[0] + q[1]
-    d2 += q[2]
+    diff.mul_(diff)
+    d2 = diff[0]
+    d2 += diff[1]
+    d2 += diff[2]
     d2 += alpha_l2
     return d2
 
@@ -254,7 +255,7 @@ def _kth_nearest_rows(feats, patch_idx, vertex_idx, alpha_l2_dense, min_degree, 
         v = vertex_idx[start : start + _CHUNK_ROWS]
         rows = feats.index_select(1, p)  # 3 x V x m
         own = rows.gather(2, v.view(1, -1, 1).expand(3, -1, 1))  # 3 x V x 1
-        d2 = _pair_d2(rows, own, alpha_l2_dense.index_select(0, v))  # V x m, inf at the vertex itself
+        d2 = _pair_d2_(rows.sub_(own), alpha_l2_dense.index_select(0, v))  # V x m, inf at the vertex itself
         kth = d2.new_full((d2.shape[0],), -float("inf"))
         if bound is None:
             todo = slice(None)
@@ -287,7 +288,7 @@ def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, m
         soft_degree = f.new_zeros(p, p, nc)
         for dy, dx, al2 in near:
             (ra, ca), (rb, cb) = _pair_slices(p, dy, dx)
-            d2 = _pair_d2(f[:, ra, ca], f[:, rb, cb], al2)
+            d2 = _pair_d2_(f[:, ra, ca] - f[:, rb, cb], al2)
             planes.append(d2)
             weight = d2.clamp(max=d2_max).neg_().exp_()
             soft_degree[ra, ca].add_(weight)
@@ -334,22 +335,18 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated
     offsets = [(dy, dx, float(alpha_l2_offsets[dy + p - 1, dx + p - 1])) for dy, dx in _half_offsets(p)]
     limits = edge_limit.tolist()
     total = []
-    laplacian_s = planes.new_zeros(p, p, n) if want_grad else None
-    pairs = p * (p - 1)  # most pairs one offset can have per patch
+    laplacian_s = planes.new_empty(p, p, n) if want_grad else None
     chunk = min(n, _CHUNK_PATCHES)
-    # Reused buffers: fresh allocations of this size cost page faults on every offset.
-    diff_buf = planes.new_empty(4 * pairs * chunk)
-    q_buf = planes.new_empty(3 * pairs * chunk)
-    d2_buf = planes.new_empty(pairs * chunk)
-    mask_buf = planes.new_empty(pairs * chunk)
-    wds_buf = planes.new_empty(pairs * chunk)
+    # One reused buffer for the pair differences; every later step works in place in it. The
+    # sweep is bound by memory traffic: fewer and cache-resident temporaries are what make it fast.
+    diff_buf = planes.new_empty(4 * p * (p - 1) * chunk)  # p (p - 1): most pairs of one offset
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         chunk_limits = limits[start:stop]
         chunk_saturated = min(max(saturated - start, 0), stop - start)
-        x = planes[..., start:stop]
+        x = planes[..., start:stop].contiguous()
         limit = edge_limit[start:stop]
-        g = laplacian_s[..., start:stop] if want_grad else None
+        g = planes.new_zeros(p, p, stop - start) if want_grad else None
         for dy, dx, al2 in offsets:
             # alpha * l^2 <= d^2: patches whose limit is below alpha * l^2 have no such edge.
             # Limits are sorted (descending), so the patches with an edge form a prefix.
@@ -358,16 +355,13 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated
                 break  # offsets are sorted by l^2: no later offset has an edge in this chunk
             (ra, ca), (rb, cb) = _pair_slices(p, dy, dx)
             h, w = ra.stop - ra.start, ca.stop - ca.start
-            size = h * w * live
-            diff = torch.sub(x[:, ra, ca, :live], x[:, rb, cb, :live], out=diff_buf[: 4 * size].view(4, h, w, live))
-            q = torch.mul(diff[:3], diff[:3], out=q_buf[: 3 * size].view(3, h, w, live))
-            d2 = torch.add(q[0], q[1], out=d2_buf[:size].view(h, w, live))
-            d2 += q[2]
-            d2 += al2  # the same operation order as _pair_d2: bitwise equal d^2
+            diff = torch.sub(x[:, ra, ca, :live], x[:, rb, cb, :live], out=diff_buf[: 4 * h * w * live].view(4, h, w, live))
+            d2 = _pair_d2_(diff[:3], al2)  # in diff[0]
             sat = min(chunk_saturated, live)
             if sat < live:
-                # Patches with eps^2 below d2_max: a pair is an edge iff d^2 <= eps^2 (ties are edges).
-                mask = torch.le(d2[..., sat:], limit[sat:live], out=mask_buf[: h * w * (live - sat)].view(h, w, live - sat))
+                # Patches with eps^2 below d2_max: a pair is an edge iff d^2 <= eps^2 (ties are
+                # edges). The float mask goes to diff[1], free now.
+                mask = torch.le(d2[..., sat:], limit[sat:live], out=diff[1][..., sat:])
             # exp(-d^2) beyond d2_max is a denormal (slow, < 1.2e-38): clamp first. In saturated
             # patches this gives the pairs with d^2 > d2_max a weight of exp(-d2_max) instead of a
             # smaller one or 0 -- a change below 1.7e-38 per pair.
@@ -376,13 +370,14 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated
                 weight[..., sat:].mul_(mask)
             ds = diff[3]
             if want_grad:
-                w_ds = torch.mul(weight, ds, out=wds_buf[:size].view(h, w, live))
+                w_ds = weight.mul_(ds)
                 total.append(torch.dot(w_ds.view(-1), ds.view(-1)))
                 g[ra, ca, :live].add_(w_ds)
                 g[rb, cb, :live].sub_(w_ds)
             else:
-                ds2 = torch.mul(ds, ds, out=wds_buf[:size].view(h, w, live))
-                total.append(torch.dot(weight.view(-1), ds2.view(-1)))
+                total.append(torch.dot(weight.view(-1), torch.mul(ds, ds, out=diff[2]).view(-1)))
+        if want_grad:
+            laplacian_s[..., start:stop] = g
     loss = torch.stack(total).double().sum() if total else planes.new_zeros((), dtype=torch.float64)
     return loss, laplacian_s
 

@@ -72,7 +72,8 @@ def make_predictor(config: EvaluateConfig, resolution) -> Tuple[Callable, str]:
                                        ("--model", config.model),
                                        ("--baseline", config.baseline)) if value is not None]
     if len(chosen) > 1:
-        raise UserError(f"give one of --checkpoint, --model and --baseline, not {' and '.join(chosen)}")
+        raise UserError("give one of --checkpoint, --model and --baseline, not "
+                        + " and ".join(chosen))
     if config.threads:
         torch.set_num_threads(config.threads)
     if config.model is not None:

@@ -46,29 +46,43 @@ def evaluate(predict: Callable, dataset, ground_truth=None, batch_size: int = 4,
     ``ground_truth``: indexable of H x W disparities (NaN invalid), aligned with ``dataset``;
     when None, the samples' own ``disp`` is used where present.
     """
-    preds, gts, psnrs, ssims = [], [], [], []
+    psnrs, ssims = [], []
+    pooled = {"epe": 0.0, "3px": 0.0, "d1": 0.0}
+    valid_pixels = 0
     starts = range(0, len(dataset), batch_size)
     if progress and tqdm is not None:
         starts = tqdm(starts, desc="evaluate", unit="batch")
     for start in starts:
         indices = list(range(start, min(len(dataset), start + batch_size)))
         samples = [dataset[i] for i in indices]
-        batch = collate_stereo(samples)
-        pred = predict(batch["left"], batch["right"])
-        photo = photometric_metrics(batch["left"], batch["right"], pred)
-        psnrs.append(photo["psnr"] * len(indices))
-        ssims.append(photo["ssim"] * len(indices))
-        for k, i in enumerate(indices):
-            gt = ground_truth[i] if ground_truth is not None else samples[k]["disp"]
-            if on_prediction is not None:
-                on_prediction(i, samples[k], pred[k, 0].numpy())
-            if gt is not None:
-                preds.append(pred[k, 0].numpy())
-                gts.append(np.asarray(gt, dtype=np.float32))
+        if len({s["left"].shape for s in samples}) > 1:  # pairs of different sizes: one at a time
+            groups = [[k] for k in range(len(samples))]
+        else:
+            groups = [list(range(len(samples)))]
+        for group in groups:
+            batch = collate_stereo([samples[k] for k in group])
+            pred = predict(batch["left"], batch["right"])
+            photo = photometric_metrics(batch["left"], batch["right"], pred)
+            psnrs.append(photo["psnr"] * len(group))
+            ssims.append(photo["ssim"] * len(group))
+            for row, k in enumerate(group):
+                i = indices[k]
+                gt = ground_truth[i] if ground_truth is not None else samples[k]["disp"]
+                if on_prediction is not None:
+                    on_prediction(i, samples[k], pred[row, 0].numpy())
+                if gt is None:
+                    continue
+                # pooled over the valid pixels of all pairs: per-pair means weighted by counts
+                gt = np.asarray(gt, dtype=np.float32)
+                metrics = disparity_metrics(pred[row, 0].numpy(), gt)
+                count = int(round(metrics["valid_fraction"] * gt.size))
+                if count:
+                    valid_pixels += count
+                    for key in pooled:
+                        pooled[key] += metrics[key] * count
     n = len(dataset)
     result = {"pairs": n, "psnr": sum(psnrs) / n if n else math.nan,
               "ssim": sum(ssims) / n if n else math.nan}
-    if gts:
-        metrics = disparity_metrics(np.stack(preds), np.stack(gts))
-        result.update({"epe": metrics["epe"], "3px": metrics["3px"], "d1": metrics["d1"]})
+    if valid_pixels:
+        result.update({key: value / valid_pixels for key, value in pooled.items()})
     return result

@@ -182,7 +182,8 @@ def scale_diversity(predictor_at: Callable[[Scale], Callable], scales: Sequence[
 
 
 def save_zoom_strip(predict_at_zoom: Callable[[float], Callable], sample: dict, path: str,
-                    zooms: Sequence[float] = STRIP_ZOOMS, ground_truth=None) -> Dict[str, np.ndarray]:
+                    zooms: Sequence[float] = STRIP_ZOOMS,
+                    ground_truth=None) -> Dict[str, np.ndarray]:
     """The paper's Fig. 3 for one pair: left image, then the disparity at each zoom ratio
     (same colour scale), then the ground truth if given. Returns the maps by column name."""
     batch = collate_stereo([sample])

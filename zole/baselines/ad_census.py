@@ -10,8 +10,8 @@ Pipeline (after Mei et al., "On building an accurate stereo matching system on g
 hardware", ICCV workshops 2011), for a BGR pair of H x W and disparities d = 0 .. D - 1::
 
     C_AD(y, x, d)     = mean over B, G, R of |I_L(y, x) - I_R(y, x - d)|
-    census(y, x)      = bit string of [I(y + v, x + u) < I(y, x)] over a window_h x window_w
-                        window without its centre (grey levels, 9 x 7 by default: 62 bits)
+    census(y, x)      = bit string of [I(y + v, x + u) < I(y, x)] over a window of
+                        7 rows x 9 columns without its centre (grey levels): 62 bits
     C_census(y, x, d) = Hamming(census_L(y, x), census_R(y, x - d))
     C(y, x, d)        = rho(C_census, lambda_census) + rho(C_AD, lambda_ad),
                         rho(c, lambda) = 1 - exp(-c / lambda)                   (0 .. 2)
@@ -32,9 +32,10 @@ hardware", ICCV workshops 2011), for a BGR pair of H x W and disparities d = 0 .
                         (and 0 where x - round(d_L) falls outside the right image)
 
 Matches that leave the other image (x - d < 0) get the largest raw cost, 2. The right-view
-disparity d_R comes from the right-view cost C_R(y, x, d) = C(y, x + d, d), aggregated the
-same way with the right image's edges. A 3 x 3 median of both maps (``median``) removes
-isolated WTA outliers before the check, as most AD-Census systems do.
+disparity d_R comes from the right-view cost C_R(y, x, d) = C(y, x + d, d) (the same matches
+seen from the right), aggregated the same way with the right image's edges. A 3 x 3 median
+of both maps (``median``) removes isolated WTA outliers before the check, as most AD-Census
+systems do.
 
 Everything is numpy/OpenCV, vectorised over the image and the disparities: the only Python
 loops run over the D disparities (raw cost) and over the scanlines (H or W steps per path).
@@ -70,7 +71,7 @@ def _check_window(window: Tuple[int, int]) -> Tuple[int, int]:
         raise ValueError(f"census window must be odd positive (height, width), got {window}")
     if height * width - 1 > _CENSUS_BITS:
         raise ValueError(f"census window {height} x {width} needs {height * width - 1} bits; "
-                         f"at most {_CENSUS_BITS} fit (9 x 7 is the usual size)")
+                         f"at most {_CENSUS_BITS} fit (7 x 9, height x width, is the usual size)")
     return height, width
 
 
@@ -119,35 +120,42 @@ def census_transform_reference(grey: np.ndarray, window: Tuple[int, int] = (7, 9
 
 def ad_census_cost(left: np.ndarray, right: np.ndarray, max_disparity: int = 64,
                    census_window: Tuple[int, int] = (7, 9), lambda_ad: float = 10.0,
-                   lambda_census: float = 30.0) -> np.ndarray:
-    """Raw AD-Census cost volume of the LEFT view, float32 H x W x D (module docstring).
+                   lambda_census: float = 30.0) -> Tuple[np.ndarray, np.ndarray]:
+    """Raw AD-Census cost volumes ``(C_L, C_R)`` of both views, float32 H x W x D each
+    (module docstring): C_L(y, x, d) compares left x with right x - d, C_R(y, x, d) =
+    C_L(y, x + d, d) right x with left x + d. Entries whose match leaves the other image are
+    ``MAX_RAW_COST``.
 
     ``left``, ``right``: uint8 H x W x 3 BGR. ``lambda_ad`` = 10 and ``lambda_census`` = 30
-    are Mei et al.'s values. Entries with x - d < 0 are ``MAX_RAW_COST``.
+    are Mei et al.'s values.
     """
     check_pair(left, right, "ad_census_cost")
     max_disparity = check_max_disparity(max_disparity, left.shape[1], "ad_census_cost")
     rows, cols = left.shape[:2]
     census_left = census_transform(_grey(left), census_window)
     census_right = census_transform(_grey(right), census_window)
-    colour_left, colour_right = left.astype(np.float32), right.astype(np.float32)
-    cost = np.full((rows, cols, max_disparity), MAX_RAW_COST, dtype=np.float32)
+    # Planar colour (C x H x W) and planar volumes (D x H x W), transposed once at the end:
+    # per-disparity work then runs on contiguous rows, several times faster than H x W x C.
+    colour_left = np.moveaxis(left, 2, 0).astype(np.int16)
+    colour_right = np.moveaxis(right, 2, 0).astype(np.int16)
+    channels = left.shape[2]
+    # Both terms take integer values (a Hamming distance 0..64, a sum of |differences|
+    # 0..3 x 255), so rho is a table lookup rather than an exp per pixel and disparity.
+    rho_census = (1.0 - np.exp(-np.arange(_CENSUS_BITS + 1) / lambda_census)).astype(np.float32)
+    rho_ad = 1.0 - np.exp(-np.arange(255 * channels + 1) / (channels * lambda_ad))
+    rho_ad = rho_ad.astype(np.float32)
+    planes_left = np.full((max_disparity, rows, cols), MAX_RAW_COST, dtype=np.float32)
+    planes_right = np.full((max_disparity, rows, cols), MAX_RAW_COST, dtype=np.float32)
     for d in range(max_disparity):
         # left pixel x matches right pixel x - d: columns d.. of the left, ..W-d of the right
-        absolute = np.abs(colour_left[:, d:] - colour_right[:, :cols - d]).mean(axis=2)
+        absolute = np.abs(colour_left[0, :, d:] - colour_right[0, :, :cols - d])
+        for channel in range(1, channels):
+            absolute += np.abs(colour_left[channel, :, d:] - colour_right[channel, :, :cols - d])
         hamming = np.bitwise_count(census_left[:, d:] ^ census_right[:, :cols - d])
-        cost[:, d:, d] = ((1.0 - np.exp(-hamming.astype(np.float32) / lambda_census))
-                          + (1.0 - np.exp(-absolute / lambda_ad)))
-    return cost
-
-
-def _right_view_cost(cost_left: np.ndarray) -> np.ndarray:
-    """C_R(y, x, d) = C_L(y, x + d, d); MAX_RAW_COST where x + d leaves the left image."""
-    cols, depth = cost_left.shape[1], cost_left.shape[2]
-    cost_right = np.full_like(cost_left, MAX_RAW_COST)
-    for d in range(depth):
-        cost_right[:, :cols - d, d] = cost_left[:, d:, d]
-    return cost_right
+        cost = rho_census[hamming] + rho_ad[absolute]
+        planes_left[d, :, d:] = planes_right[d, :, :cols - d] = cost
+    return (np.ascontiguousarray(planes_left.transpose(1, 2, 0)),
+            np.ascontiguousarray(planes_right.transpose(1, 2, 0)))
 
 
 def _box_mean(cost: np.ndarray, size: int) -> np.ndarray:
@@ -172,18 +180,22 @@ def scanline_optimisation(cost: np.ndarray, p1, p2) -> np.ndarray:
     ``cost``: float32 N x M x D; ``p1``, ``p2``: scalars or N x M arrays (the penalty of the
     step from i - 1 to i; row 0 unused). Returns L, float32 N x M x D.
     """
-    steps = cost.shape[0]
-    p1 = np.broadcast_to(np.asarray(p1, dtype=np.float32), cost.shape[:2])
-    p2 = np.broadcast_to(np.asarray(p2, dtype=np.float32), cost.shape[:2])
+    steps, count, _ = cost.shape
+    p1 = np.broadcast_to(np.asarray(p1, dtype=np.float32), (steps, count))[..., None]
+    p2 = np.broadcast_to(np.asarray(p2, dtype=np.float32), (steps, count))[..., None]
     path = np.empty_like(cost)
-    previous = path[0] = cost[0]
+    path[0] = cost[0]
+    best, step = np.empty_like(cost[0]), np.empty_like(cost[0])
+    previous_min = np.empty((count, 1), dtype=np.float32)
     for i in range(1, steps):
-        previous_min = previous.min(axis=1, keepdims=True)
-        best = np.minimum(previous, previous_min + p2[i][:, None])
-        step = previous + p1[i][:, None]
+        previous = path[i - 1]
+        np.min(previous, axis=1, keepdims=True, out=previous_min)
+        np.minimum(previous, previous_min + p2[i], out=best)
+        np.add(previous, p1[i], out=step)
         np.minimum(best[:, 1:], step[:, :-1], out=best[:, 1:])    # from d - 1
         np.minimum(best[:, :-1], step[:, 1:], out=best[:, :-1])   # from d + 1
-        previous = path[i] = cost[i] + best - previous_min
+        best -= previous_min
+        np.add(cost[i], best, out=path[i])
     return path
 
 
@@ -208,12 +220,26 @@ def scanline_reference(cost: np.ndarray, p1, p2) -> np.ndarray:
     return path.astype(np.float32)
 
 
-def _edge_penalties(grey: np.ndarray, axis: int, p1: float, p2: float, threshold: float,
+def _edge_penalties(grey: np.ndarray, p1: float, p2: float, threshold: float,
                     divisor: float) -> Tuple[np.ndarray, np.ndarray]:
-    """P1, P2 per step along ``axis``: divided by ``divisor`` across a grey-level edge."""
-    change = np.abs(np.diff(grey.astype(np.float32), axis=axis, prepend=np.take(grey, [0], axis=axis)))
+    """P1, P2 (N x M) of the steps i - 1 -> i along axis 0 of ``grey``, divided by ``divisor``
+    where the grey level changes by more than ``threshold``; row 0 (no step) keeps P1, P2."""
+    change = np.zeros(grey.shape, dtype=np.float32)
+    change[1:] = np.abs(np.diff(grey.astype(np.float32), axis=0))
     scale = np.where(change > threshold, 1.0 / divisor, 1.0).astype(np.float32)
     return p1 * scale, p2 * scale
+
+
+def _paths_along_axis0(volume: np.ndarray, grey: np.ndarray, p1: float, p2: float,
+                       threshold: float, divisor: float) -> np.ndarray:
+    """Sum of the forward and backward scanline paths along axis 0."""
+    total = None
+    for flip in (slice(None), slice(None, None, -1)):
+        # A reversed view walks backwards without copying; the penalties follow the walk.
+        pen1, pen2 = _edge_penalties(grey[flip], p1, p2, threshold, divisor)
+        path = scanline_optimisation(volume[flip], pen1, pen2)[flip]
+        total = path if total is None else total + path
+    return total
 
 
 def aggregate_cost(cost: np.ndarray, grey: np.ndarray, aggregation: int = 5, p1: float = 0.5,
@@ -227,19 +253,13 @@ def aggregate_cost(cost: np.ndarray, grey: np.ndarray, aggregation: int = 5, p1:
     grey-level steps above 15 (Mei et al. divide by 4 and 10 with a threshold of 15).
     """
     boxed = _box_mean(cost, aggregation)
-    total = np.zeros_like(boxed)
-    for axis in (0, 1):
-        # scanline_optimisation walks along axis 0: put the path axis first.
-        volume = boxed if axis == 0 else np.ascontiguousarray(boxed.transpose(1, 0, 2))
-        reference = grey if axis == 0 else grey.T
-        for reverse in (False, True):
-            flip = (slice(None, None, -1),) if reverse else (slice(None),)
-            # the step penalty belongs to the pair (i - 1, i) in walking order
-            step_grey = np.ascontiguousarray(reference[flip])
-            pen1, pen2 = _edge_penalties(step_grey, 0, p1, p2, edge_threshold, edge_penalty_divisor)
-            path = scanline_optimisation(np.ascontiguousarray(volume[flip]), pen1, pen2)[flip]
-            total += path if axis == 0 else path.transpose(1, 0, 2)
-    return total / 4.0
+    penalties = (p1, p2, edge_threshold, edge_penalty_divisor)
+    vertical = _paths_along_axis0(boxed, grey, *penalties)
+    # scanline_optimisation walks along axis 0: the x paths run on the W x H x D transpose.
+    across = np.ascontiguousarray(boxed.transpose(1, 0, 2))
+    horizontal = _paths_along_axis0(across, np.ascontiguousarray(grey.T), *penalties)
+    vertical += horizontal.transpose(1, 0, 2)
+    return vertical / 4.0
 
 
 def winner_takes_all(cost: np.ndarray) -> np.ndarray:
@@ -275,9 +295,10 @@ def left_right_consistency(disparity_left: np.ndarray, disparity_right: np.ndarr
     if disparity_left.shape != disparity_right.shape or disparity_left.ndim != 2:
         raise ValueError(f"left_right_consistency needs two H x W maps of the same size, got "
                          f"{disparity_left.shape} and {disparity_right.shape}")
-    rows, cols = disparity_left.shape
+    cols = disparity_left.shape[1]
     finite = np.isfinite(disparity_left)
-    target = np.arange(cols)[None, :] - np.round(np.where(finite, disparity_left, 0)).astype(np.int64)
+    shift = np.round(np.where(finite, disparity_left, 0)).astype(np.int64)
+    target = np.arange(cols)[None, :] - shift
     inside = finite & (target >= 0) & (target < cols)
     matched = np.take_along_axis(disparity_right, np.clip(target, 0, cols - 1), axis=1)
     with np.errstate(invalid="ignore"):
@@ -302,8 +323,8 @@ def ad_census_disparity(left: np.ndarray, right: np.ndarray, max_disparity: int 
     check_pair(left, right, "ad_census_disparity")
     if median not in (0, 1, 3, 5):
         raise ValueError(f"median must be 0, 1, 3 or 5 (OpenCV float median sizes), got {median}")
-    cost_left = ad_census_cost(left, right, max_disparity, census_window, lambda_ad, lambda_census)
-    cost_right = _right_view_cost(cost_left)
+    cost_left, cost_right = ad_census_cost(left, right, max_disparity, census_window, lambda_ad,
+                                           lambda_census)
     options = dict(aggregation=aggregation, p1=p1, p2=p2, edge_threshold=edge_threshold,
                    edge_penalty_divisor=edge_penalty_divisor)
     disparity_left = winner_takes_all(aggregate_cost(cost_left, _grey(left), **options))

@@ -53,5 +53,6 @@ def baseline_predictor(name: str, **options) -> Callable:
         options.setdefault("fill", "background")
         return pairwise_predictor(lambda left, right: sgbm_disparity(left, right, **options))
     if name == "ad-census":
-        return pairwise_predictor(lambda left, right: ad_census_disparity(left, right, **options)[0])
+        return pairwise_predictor(
+            lambda left, right: ad_census_disparity(left, right, **options)[0])
     raise ValueError(f"unknown baseline {name!r}; choose one of {', '.join(BASELINES)}")

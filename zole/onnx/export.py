@@ -41,8 +41,8 @@ from zole.onnx_runtime import (DEPLOY_LAYOUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH
                                META_LAYOUT, META_MEAN, META_PROVENANCE, META_QUANTIZATION,
                                META_WIDTH, RAW_INPUTS, RAW_LAYOUT, RAW_OUTPUT)
 
-__all__ = ["DEFAULT_OPSET", "TRACE_SIZE", "QUANTIZATION_NONE", "export_network", "export_onnx",
-           "export_checkpoint", "set_metadata"]
+__all__ = ["DEFAULT_OPSET", "TRACE_SIZE", "QUANTIZATION_NONE", "DEFAULT_CALIBRATION_PAIRS",
+           "export_network", "export_onnx", "export_checkpoint", "set_metadata"]
 
 # Opset 18: the first with Resize antialias (needed by the deploy pipeline); onnxruntime 1.14+.
 DEFAULT_OPSET = RESIZE_OPSET
@@ -50,6 +50,9 @@ DEFAULT_OPSET = RESIZE_OPSET
 # frozen into the graph by mistake shows up at any other size (the tests run other sizes).
 TRACE_SIZE = (128, 192)
 QUANTIZATION_NONE = "none"
+# Target-domain pairs the int8 ranges are calibrated on (zole.onnx.quantize; defined here, where
+# the command line can read it without importing onnxruntime.quantization).
+DEFAULT_CALIBRATION_PAIRS = 32
 
 
 def _check_size(size: Optional[Tuple[int, int]], raw: bool) -> Optional[Tuple[int, int]]:
@@ -74,11 +77,13 @@ def _drop_initializer_inputs(model: onnx.ModelProto) -> None:
 
 def export_network(model: nn.Module, opset: int = DEFAULT_OPSET,
                    size: Optional[Tuple[int, int]] = None,
-                   optimize: bool = True) -> onnx.ModelProto:
+                   optimize: bool = True, fold_weights: bool = False) -> onnx.ModelProto:
     """The bare network as ONNX: inputs ``img0``, ``img1`` (N x 3 x H x W preprocessed), output
     ``predict_flow1`` (N x 1 x H/2 x W/2, negative disparity). Dynamic N, H, W unless ``size``
     (H, W, multiples of 64) fixes them with N = 1. ``optimize``: the exact rewrites of
-    ``zole.onnx.optimize`` for onnxruntime's CPU kernels. ``model`` is left in its mode."""
+    ``zole.onnx.optimize`` for onnxruntime's CPU kernels, with the rearranged weights stored
+    (``fold_weights``, for the quantiser) or computed in the graph from the state_dict-named
+    initializers (default). ``model`` is left in its mode."""
     size = _check_size(size, raw=True)
     height, width = size or TRACE_SIZE
     dummy = tuple(torch.zeros(1, 3, height, width) for _ in RAW_INPUTS)
@@ -104,7 +109,7 @@ def export_network(model: nn.Module, opset: int = DEFAULT_OPSET,
     exported = onnx.load_from_string(buffer.getvalue())
     _drop_initializer_inputs(exported)
     if optimize:
-        optimize_for_cpu(exported)
+        optimize_for_cpu(exported, fold=fold_weights)
     return exported
 
 
@@ -123,20 +128,21 @@ def _mean_of(model: nn.Module) -> np.ndarray:
 
 def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_OPSET,
                 size: Optional[Tuple[int, int]] = None,
-                metadata: Optional[Mapping[str, object]] = None, optimize: bool = True) -> Path:
+                metadata: Optional[Mapping[str, object]] = None, optimize: bool = True,
+                fold_weights: bool = False) -> Path:
     """Write ``model`` as ONNX to ``path`` (atomically) and check it with onnx.checker.
 
     ``raw``: the bare network (``export_network``); otherwise the deploy pipeline (any H x W
     uint8 NHWC pair -> positive disparity N x H x W, ``zole.onnx.pipeline``). ``size``: (H, W)
     for a static-shape export (batch 1). ``metadata``: provenance, stored as JSON.
-    ``optimize``: see ``export_network``.
+    ``optimize``, ``fold_weights``: see ``export_network``.
     """
     size = _check_size(size, raw)
     if not raw and opset < RESIZE_OPSET:
         raise ValueError(f"the deploy pipeline needs opset >= {RESIZE_OPSET} (Resize "
                          f"antialias), got {opset}; use raw=True (--raw) for older runtimes")
     network_size = size if raw or size is None else adapted_size(*size)
-    network = export_network(model, opset, network_size, optimize)
+    network = export_network(model, opset, network_size, optimize, fold_weights)
     exported = network if raw else deploy_model(network, _mean_of(model), size)
     mean = [float(value) for value in _mean_of(model).reshape(-1)]
     set_metadata(exported, {
@@ -158,7 +164,7 @@ def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_
 
 def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: int = DEFAULT_OPSET,
                       size: Optional[Tuple[int, int]] = None, quantize: Optional[str] = None,
-                      calibration_pairs: Optional[int] = None) -> Path:
+                      calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS) -> Path:
     """``tools/export_onnx.py``: the checkpoint (default ``DEFAULT_CHECKPOINT``, any format of
     ``zole.checkpoint.FORMATS``) exported to ``output``; ``quantize="int8"`` adds static QDQ
     quantisation calibrated on ``calibration_pairs`` PhoneStereo("train") pairs."""
@@ -178,9 +184,12 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: int = D
     provenance = {**provenance, "exported_from": Path(checkpoint).name}
     if quantize in (None, QUANTIZATION_NONE):
         return export_onnx(model, output, raw=raw, opset=opset, size=size, metadata=provenance)
-    from zole.onnx.quantize import DEFAULT_CALIBRATION_PAIRS, quantize_int8
+    if raw:
+        raise ValueError("int8 quantisation takes the deploy pipeline (its preprocessing and "
+                         "resizing stay float); drop --raw")
+    # Imported here: onnxruntime.quantization pulls in sympy (seconds of import time).
+    from zole.onnx.quantize import quantize_int8
     with tempfile.TemporaryDirectory(prefix="zole_onnx_") as folder:
-        float_model = export_onnx(model, Path(folder) / "float32.onnx", raw=raw, opset=opset,
-                                  size=size, metadata=provenance)
-        pairs = DEFAULT_CALIBRATION_PAIRS if calibration_pairs is None else calibration_pairs
-        return quantize_int8(float_model, output, calibration_pairs=pairs)
+        float_model = export_onnx(model, Path(folder) / "float32.onnx", opset=opset, size=size,
+                                  metadata=provenance, fold_weights=True)
+        return quantize_int8(float_model, output, calibration_pairs=calibration_pairs)

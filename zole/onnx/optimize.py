@@ -8,10 +8,14 @@ channels), and ten deconvolutions upsample by 2. Profiled on this machine (width
 512, one thread, CPU time), the two rewrites below take the network from 1.02 s to 0.91 s
 (PyTorch eager: 1.07 s); ``benchmarks/bench_onnx.py`` measures them.
 
-Both are exact up to float rounding, and both keep every weight as the initializer of its
-state_dict name: the rearranged weights are computed in the graph (Slice, Gather, Transpose,
-Reshape of the initializer), which onnxruntime folds into constants when the session starts.
-So ``zole.onnx.weights`` reads the weights back unchanged.
+Both are exact up to float rounding, and by default both keep every weight as the
+initializer of its state_dict name: the rearranged weights are computed in the graph (Slice,
+Gather, Transpose, Reshape of the initializer), which onnxruntime folds into constants when the
+session starts, so ``zole.onnx.weights`` reads the weights back unchanged. With ``fold=True``
+the rearranged weights are stored instead, as initializers named ``<key>/subpixel`` and
+``<key>/in_<start>_<stop>`` (``folded_name``); the quantiser needs that (it quantises
+initializers per output channel, but a computed weight only per tensor, like an activation),
+and ``zole.onnx.weights`` inverts them (``unfold_weights``).
 
 ``split_thin_concat_inputs``: a Conv on ``Concat(parts)`` whose trailing parts are thinner than
 a block while the leading parts fill whole blocks is computed as
@@ -35,13 +39,65 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["NCHWC_BLOCK", "optimize_for_cpu", "split_thin_concat_inputs",
-           "subpixel_deconvolutions"]
+           "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
+           "unfold_weights"]
 
 # MLAS's NCHWc block is 16 floats with AVX-512 and 8 with AVX2; a multiple of 16 suits both.
 NCHWC_BLOCK = 16
 _INT64_MAX = np.iinfo(np.int64).max
 # Ops that keep the channel count of their first input (for the channel bookkeeping).
 _CHANNEL_PRESERVING = ("LeakyRelu", "Relu", "Div", "Mul", "Identity")
+# taps[a][r] = 3 - a - 2 r: the deconvolution kernel rows (and columns) of output phase a.
+_SUBPIXEL_TAPS = ((3, 1), (2, 0))
+SUBPIXEL_SUFFIX = "/subpixel"
+SLICE_SUFFIX = "/in_"
+
+
+def subpixel_weight(weight: np.ndarray) -> np.ndarray:
+    """Deconvolution weight ci x co x 4 x 4 -> the phase convolution's (4 co) x ci x 2 x 2,
+    phase-major (phase 2a + b): ``out[(2a + b) co + o, i, r, s] = w[i, o, 3 - a - 2r,
+    3 - b - 2s]``."""
+    taps = np.array(_SUBPIXEL_TAPS)
+    phases = weight[:, :, taps][:, :, :, :, taps]            # ci, co, a, r, b, s
+    c_in, c_out = weight.shape[:2]
+    return np.ascontiguousarray(phases.transpose(2, 4, 1, 0, 3, 5)).reshape(
+        4 * c_out, c_in, 2, 2)
+
+
+def subpixel_weight_inverse(phase_weight: np.ndarray) -> np.ndarray:
+    """Inverse of ``subpixel_weight``: (4 co) x ci x 2 x 2 -> ci x co x 4 x 4 (each of the 16
+    deconvolution taps appears in exactly one phase)."""
+    c_out, c_in = phase_weight.shape[0] // 4, phase_weight.shape[1]
+    phases = phase_weight.reshape(2, 2, c_out, c_in, 2, 2).transpose(3, 2, 0, 4, 1, 5)
+    weight = np.empty((c_in, c_out, 4, 4), dtype=phase_weight.dtype)
+    for a, rows in enumerate(_SUBPIXEL_TAPS):
+        for r, ky in enumerate(rows):
+            for b, cols in enumerate(_SUBPIXEL_TAPS):
+                for c, kx in enumerate(cols):
+                    weight[:, :, ky, kx] = phases[:, :, a, r, b, c]
+    return weight
+
+
+def unfold_weights(arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """The original tensors of ``fold=True`` initializers: ``<key>/subpixel`` (weight or
+    tiled bias) and the input-channel slices ``<key>/in_<start>_<stop>`` (concatenated)."""
+    found: Dict[str, np.ndarray] = {}
+    slices: Dict[str, List] = {}
+    for name, array in arrays.items():
+        if name.endswith(SUBPIXEL_SUFFIX):
+            key = name[: -len(SUBPIXEL_SUFFIX)]
+            found[key] = (subpixel_weight_inverse(array) if array.ndim == 4
+                          else array[: array.shape[0] // 4])
+        elif SLICE_SUFFIX in name:
+            key, _, span = name.rpartition(SLICE_SUFFIX)
+            start, _, stop = span.partition("_")
+            if start.isdigit() and stop.isdigit():
+                slices.setdefault(key, []).append((int(start), int(stop), array))
+    for key, parts in slices.items():
+        parts.sort(key=lambda part: part[0])
+        if parts[0][0] == 0 and all(a[1] == b[0] for a, b in zip(parts, parts[1:])):
+            found[key] = np.concatenate([part[2] for part in parts], axis=1)
+    return found
 
 
 def _attributes(node: onnx.NodeProto) -> Dict[str, object]:
@@ -59,6 +115,10 @@ class _Rewriter:
         self.producers = {output: node for node in model.graph.node for output in node.output}
         self.nodes: List[onnx.NodeProto] = []
         self.prefix = ""
+
+    def initializer(self, name: str, value: np.ndarray) -> str:
+        self.graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(value), name))
+        return name
 
     def constant(self, name: str, value) -> str:
         output = self.prefix + name
@@ -94,7 +154,8 @@ class _Rewriter:
         self.graph.node.extend(self.nodes)
 
 
-def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> int:
+def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK,
+                             fold: bool = False) -> int:
     """Rewrite in place (see the module docstring); returns the number of Convs rewritten."""
     rewriter = _Rewriter(model)
     count = 0
@@ -118,15 +179,22 @@ def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -
             continue
         rewriter.prefix = node.name + "/blocked/"
         attributes = _attributes(node)
-        one = rewriter.constant("axis", np.array([1], np.int64))
-        cut = rewriter.constant("cut", np.array([leading], np.int64))
         wide = rewriter.node("Concat", parts[:keep], "wide_input", axis=1)
         thin = (parts[keep] if len(parts) - keep == 1
                 else rewriter.node("Concat", parts[keep:], "thin_input", axis=1))
-        wide_weight = rewriter.node("Slice", [node.input[1], rewriter.constant(
-            "zero", np.array([0], np.int64)), cut, one], "wide_weight")
-        thin_weight = rewriter.node("Slice", [node.input[1], cut, rewriter.constant(
-            "end", np.array([weight.shape[1]], np.int64)), one], "thin_weight")
+        if fold:
+            key, total = node.input[1], int(weight.shape[1])
+            wide_weight = rewriter.initializer(f"{key}{SLICE_SUFFIX}0_{leading}",
+                                               weight[:, :leading])
+            thin_weight = rewriter.initializer(f"{key}{SLICE_SUFFIX}{leading}_{total}",
+                                               weight[:, leading:])
+        else:
+            one = rewriter.constant("axis", np.array([1], np.int64))
+            cut = rewriter.constant("cut", np.array([leading], np.int64))
+            wide_weight = rewriter.node("Slice", [node.input[1], rewriter.constant(
+                "zero", np.array([0], np.int64)), cut, one], "wide_weight")
+            thin_weight = rewriter.node("Slice", [node.input[1], cut, rewriter.constant(
+                "end", np.array([weight.shape[1]], np.int64)), one], "thin_weight")
         wide_out = rewriter.node("Conv", [wide, wide_weight] + list(node.input[2:]), "wide_conv",
                                  **attributes)
         thin_out = rewriter.node("Conv", [thin, thin_weight], "thin_conv", **attributes)
@@ -149,7 +217,7 @@ def _is_release_deconvolution(node: onnx.NodeProto, weight: Optional[np.ndarray]
             and attributes.get("auto_pad", b"NOTSET") in (b"NOTSET", "NOTSET"))
 
 
-def subpixel_deconvolutions(model: onnx.ModelProto) -> int:
+def subpixel_deconvolutions(model: onnx.ModelProto, fold: bool = False) -> int:
     """Rewrite in place (see the module docstring); returns the number of ConvTransposes."""
     rewriter = _Rewriter(model)
     count = 0
@@ -160,18 +228,24 @@ def subpixel_deconvolutions(model: onnx.ModelProto) -> int:
             continue
         rewriter.prefix = node.name + "/subpixel/"
         c_in, c_out = int(weight.shape[0]), int(weight.shape[1])
-        # taps[a, r] = 3 - a - 2r: the kernel rows (and columns) of phase a.
-        taps = rewriter.constant("taps", np.array([[3, 1], [2, 0]], np.int64))
-        rows = rewriter.node("Gather", [node.input[1], taps], "weight_rows", axis=2)
-        phases = rewriter.node("Gather", [rows, taps], "weight_phases", axis=4)
-        # ci, co, a, r, b, s -> a, b, co, ci, r, s -> (4 co) x ci x 2 x 2, phase-major
-        ordered = rewriter.node("Transpose", [phases], "weight_ordered", perm=[2, 4, 1, 0, 3, 5])
-        conv_weight = rewriter.node("Reshape", [ordered, rewriter.constant(
-            "weight_shape", np.array([4 * c_out, c_in, 2, 2], np.int64))], "weight")
-        inputs = [node.input[0], conv_weight]
-        if len(node.input) > 2 and node.input[2]:
-            inputs.append(rewriter.node("Tile", [node.input[2], rewriter.constant(
-                "repeats", np.array([4], np.int64))], "bias"))
+        bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
+        if fold:
+            inputs = [node.input[0], rewriter.initializer(node.input[1] + SUBPIXEL_SUFFIX,
+                                                          subpixel_weight(weight))]
+            if bias is not None:
+                inputs.append(rewriter.initializer(bias + SUBPIXEL_SUFFIX,
+                                                   np.tile(rewriter.weights[bias], 4)))
+        else:  # subpixel_weight as graph ops on the initializer (folded by onnxruntime)
+            taps = rewriter.constant("taps", np.array(_SUBPIXEL_TAPS, np.int64))
+            rows = rewriter.node("Gather", [node.input[1], taps], "weight_rows", axis=2)
+            phases = rewriter.node("Gather", [rows, taps], "weight_phases", axis=4)
+            ordered = rewriter.node("Transpose", [phases], "weight_ordered",
+                                    perm=[2, 4, 1, 0, 3, 5])
+            inputs = [node.input[0], rewriter.node("Reshape", [ordered, rewriter.constant(
+                "weight_shape", np.array([4 * c_out, c_in, 2, 2], np.int64))], "weight")]
+            if bias is not None:
+                inputs.append(rewriter.node("Tile", [bias, rewriter.constant(
+                    "repeats", np.array([4], np.int64))], "bias"))
         padded = rewriter.node("Conv", inputs, "conv", kernel_shape=[2, 2], pads=[1, 1, 1, 1])
         axes = rewriter.constant("axes", np.array([1, 2, 3], np.int64))
         crops = []
@@ -194,8 +268,20 @@ def subpixel_deconvolutions(model: onnx.ModelProto) -> int:
     return count
 
 
-def optimize_for_cpu(model: onnx.ModelProto) -> Dict[str, int]:
+def _drop_unused_initializers(model: onnx.ModelProto) -> None:
+    used = {name for node in model.graph.node for name in node.input}
+    kept = [tensor for tensor in model.graph.initializer if tensor.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(kept)
+
+
+def optimize_for_cpu(model: onnx.ModelProto, fold: bool = False) -> Dict[str, int]:
     """Both rewrites, in place (the channel split first: it reads the ConvTranspose weights
-    that give the flow's single channel). Returns how many nodes each rewrote."""
-    return {"split_thin_concat_inputs": split_thin_concat_inputs(model),
-            "subpixel_deconvolutions": subpixel_deconvolutions(model)}
+    that give the flow's single channel). ``fold``: store the rearranged weights (and drop
+    the originals) instead of computing them in the graph. Returns how many nodes each
+    rewrote."""
+    counts = {"split_thin_concat_inputs": split_thin_concat_inputs(model, fold=fold),
+              "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold)}
+    if fold:
+        _drop_unused_initializers(model)
+    return counts

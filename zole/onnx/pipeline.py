@@ -32,7 +32,8 @@ from onnx import TensorProto, helper, numpy_helper
 from zole.models.dispnet import INPUT_MULTIPLE, INPUT_SCALE
 from zole.onnx_runtime import DEPLOY_INPUTS, DEPLOY_OUTPUT, RAW_INPUTS, RAW_OUTPUT
 
-__all__ = ["RESIZE_OPSET", "RESIZE_ATTRIBUTES", "MEAN_INITIALIZER", "deploy_model"]
+__all__ = ["RESIZE_OPSET", "RESIZE_ATTRIBUTES", "MEAN_INITIALIZER", "DEPLOY_NODE_PREFIX",
+           "deploy_model"]
 
 # Resize's antialias attribute appeared in opset 18.
 RESIZE_OPSET = 18
@@ -40,20 +41,22 @@ RESIZE_ATTRIBUTES = {"mode": "linear", "coordinate_transformation_mode": "half_p
                      "antialias": 1, "exclude_outside": 1}
 # The state_dict key of the per-channel mean, kept as the initializer's name.
 MEAN_INITIALIZER = "mean"
-_PREFIX = "deploy/"
+DEPLOY_NODE_PREFIX = "deploy/"
 
 
 class _Nodes:
-    """Accumulates the new nodes; every tensor and node name gets the ``deploy/`` prefix."""
+    """Accumulates the new nodes. Node names, and the names of the tensors they make, get the
+    ``deploy/`` prefix; only img0, img1 and disparity keep theirs (the network's inputs and the
+    model's output)."""
 
     def __init__(self):
         self.nodes = []
 
     def add(self, op_type: str, inputs, output: str, **attributes) -> str:
-        name = output if output in (RAW_INPUTS + (DEPLOY_OUTPUT,)) else _PREFIX + output
-        self.nodes.append(helper.make_node(op_type, list(inputs), [name], name=name,
-                                           **attributes))
-        return name
+        tensor = output if output in RAW_INPUTS + (DEPLOY_OUTPUT,) else DEPLOY_NODE_PREFIX + output
+        self.nodes.append(helper.make_node(op_type, list(inputs), [tensor],
+                                           name=DEPLOY_NODE_PREFIX + output, **attributes))
+        return tensor
 
     def constant(self, output: str, value: np.ndarray) -> str:
         return self.add("Constant", [], output, value=numpy_helper.from_array(value))
@@ -63,45 +66,41 @@ def _ints(*values: int) -> np.ndarray:
     return np.array(values, dtype=np.int64)
 
 
-def _deploy_nodes(nodes: _Nodes, post: _Nodes) -> None:
-    """Preprocessing into ``nodes`` (they produce img0, img1), postprocessing of predict_flow1
-    into ``post``."""
-    shape = nodes.add("Shape", [DEPLOY_INPUTS[0]], "input_shape")          # N, H, W, 3
-    batch = nodes.add("Slice", [shape, nodes.constant("zero", _ints(0)),
-                                nodes.constant("one", _ints(1))], "batch")
-    size = nodes.add("Slice", [shape, "deploy/one", nodes.constant("three", _ints(3))],
-                     "size")                                               # H, W
-    multiple = nodes.constant("input_multiple", _ints(INPUT_MULTIPLE))
+def _deploy_nodes(pre: _Nodes, post: _Nodes) -> None:
+    """Preprocessing into ``pre`` (its last nodes produce img0, img1), postprocessing of
+    predict_flow1 into ``post``."""
+    zero, one = pre.constant("zero", _ints(0)), pre.constant("one", _ints(1))
+    two, three = pre.constant("two", _ints(2)), pre.constant("three", _ints(3))
+    shape = pre.add("Shape", [DEPLOY_INPUTS[0]], "input_shape")            # N, H, W, 3
+    batch = pre.add("Slice", [shape, zero, one], "batch")
+    size = pre.add("Slice", [shape, one, three], "size")                   # H, W
+    multiple = pre.constant("input_multiple", _ints(INPUT_MULTIPLE))
     # ceil(x / 64) 64 = floor((x + 63) / 64) 64 (int64 Div truncates; x > 0)
-    rounded_up = nodes.add("Add", [size, nodes.constant("multiple_minus_one",
-                                                        _ints(INPUT_MULTIPLE - 1))], "size_up")
-    adapted = nodes.add("Mul", [nodes.add("Div", [rounded_up, multiple], "blocks"), multiple],
-                        "adapted_size")                                    # aH, aW
-    net_size = nodes.add("Concat", [batch, nodes.constant("channels", _ints(3)), adapted],
-                         "network_input_size", axis=0)
-    out_size = nodes.add("Concat", [batch, "deploy/one", size], "output_size", axis=0)
+    rounded_up = pre.add("Add", [size, pre.constant("multiple_minus_one",
+                                                    _ints(INPUT_MULTIPLE - 1))], "size_up")
+    adapted = pre.add("Mul", [pre.add("Div", [rounded_up, multiple], "blocks"), multiple],
+                      "adapted_size")                                      # aH, aW
+    net_size = pre.add("Concat", [batch, three, adapted], "network_input_size", axis=0)
+    out_size = pre.add("Concat", [batch, one, size], "output_size", axis=0)
 
-    scale = nodes.constant("input_scale", np.array(INPUT_SCALE, dtype=np.float32))
+    scale = pre.constant("input_scale", np.array(INPUT_SCALE, dtype=np.float32))
     for view, blob in zip(DEPLOY_INPUTS, RAW_INPUTS):
-        image = nodes.add("Cast", [view], f"{view}_float", to=TensorProto.FLOAT)
-        image = nodes.add("Transpose", [image], f"{view}_nchw", perm=[0, 3, 1, 2])
-        image = nodes.add("Mul", [image, scale], f"{view}_scaled")
-        image = nodes.add("Sub", [image, MEAN_INITIALIZER], f"{view}_nomean")
-        nodes.add("Resize", [image, "", "", net_size], blob, **RESIZE_ATTRIBUTES)
+        image = pre.add("Cast", [view], f"{view}_float", to=TensorProto.FLOAT)
+        image = pre.add("Transpose", [image], f"{view}_nchw", perm=[0, 3, 1, 2])
+        image = pre.add("Mul", [image, scale], f"{view}_scaled")
+        image = pre.add("Sub", [image, MEAN_INITIALIZER], f"{view}_nomean")
+        pre.add("Resize", [image, "", "", net_size], blob, **RESIZE_ATTRIBUTES)
 
     flow = post.add("Resize", [RAW_OUTPUT, "", "", out_size], "flow_resized",
-                     **RESIZE_ATTRIBUTES)
+                    **RESIZE_ATTRIBUTES)
     # Eltwise coeff W / aW (disparity in input pixels), then the sign flip of Caffe's writer.
-    widths = post.add("Cast", [post.add("Slice", [size, "deploy/one",
-                                                  post.constant("two", _ints(2))], "width")],
-                      "width_float", to=TensorProto.FLOAT)
-    adapted_widths = post.add("Cast", [post.add("Slice", [adapted, "deploy/one", "deploy/two"],
-                                                "adapted_width")],
-                              "adapted_width_float", to=TensorProto.FLOAT)
-    factor = post.add("Neg", [post.add("Div", [widths, adapted_widths], "width_ratio")],
+    width = post.add("Cast", [post.add("Slice", [size, one, two], "width")], "width_float",
+                     to=TensorProto.FLOAT)
+    adapted_width = post.add("Cast", [post.add("Slice", [adapted, one, two], "adapted_width")],
+                             "adapted_width_float", to=TensorProto.FLOAT)
+    factor = post.add("Neg", [post.add("Div", [width, adapted_width], "width_ratio")],
                       "disparity_factor")
-    scaled = post.add("Mul", [flow, factor], "flow_scaled")
-    post.add("Squeeze", [scaled, "deploy/one"], DEPLOY_OUTPUT)
+    post.add("Squeeze", [post.add("Mul", [flow, factor], "flow_scaled"), one], DEPLOY_OUTPUT)
 
 
 def deploy_model(raw: onnx.ModelProto, mean: np.ndarray,

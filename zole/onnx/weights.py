@@ -8,7 +8,9 @@ each state_dict tensor is the initializer of the same name, which the export kee
 A statically quantised model (``onnxruntime.quantization``, QDQ format) has no float
 initializer ``conv1.weight`` but ``conv1.weight_quantized`` read through a DequantizeLinear
 node; such a key is read as that node computes it, ``(q - zero_point) x scale`` per output
-channel (``axis``), so a quantised model comes back as the float model it runs.
+channel (``axis``), so a quantised model comes back as the float model it runs. Weights that
+``zole.onnx.optimize`` stored rearranged (``<key>/subpixel``, ``<key>/in_<a>_<b>``, as the
+quantised export does) are put back into the state_dict layout (``unfold_weights``).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from onnx import numpy_helper
 
 from zole.checkpoint import CheckpointError, Loaded
 from zole.models import build_model
+from zole.onnx.optimize import unfold_weights
 from zole.onnx.pipeline import MEAN_INITIALIZER
 from zole.onnx_runtime import META_ARCH, META_MEAN, META_PROVENANCE, META_WIDTH
 
@@ -95,24 +98,21 @@ def read_onnx_weights(path) -> Loaded:
     model = _load(path)
     config, mean, provenance = _metadata(model, path)
     arrays = {tensor.name: numpy_helper.to_array(tensor) for tensor in model.graph.initializer}
-    dequantized = _dequantized(model, arrays)
+    arrays.update(_dequantized(model, arrays))
+    arrays.update(unfold_weights(arrays))
     try:
         with torch.device("meta"):  # names and shapes only, no 38 M-parameter initialisation
             expected = build_model(config["arch"], width=config["width"]).state_dict()
     except ValueError as error:
         raise CheckpointError(f"{path}: metadata config {config} does not build a model "
                               f"({error})") from None
-    state_dict = {}
-    for key in expected:
-        if key == MEAN_INITIALIZER:
-            continue
-        array = arrays.get(key, dequantized.get(key))
-        if array is not None:
-            state_dict[key] = torch.from_numpy(np.array(array, copy=True))
     stored_mean = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
     if MEAN_INITIALIZER in arrays and not np.array_equal(
             arrays[MEAN_INITIALIZER].reshape(1, 3, 1, 1), stored_mean):
         raise CheckpointError(f"{path}: metadata {META_MEAN} {mean} disagrees with the graph's "
                               f"mean initializer {arrays[MEAN_INITIALIZER].reshape(-1).tolist()}")
-    state_dict[MEAN_INITIALIZER] = torch.from_numpy(stored_mean)
+    arrays[MEAN_INITIALIZER] = stored_mean
+    # In the model's key order; a key without a tensor is left out for the caller's check.
+    state_dict = {key: torch.from_numpy(np.array(arrays[key], copy=True))
+                  for key in expected if key in arrays}
     return state_dict, config, provenance

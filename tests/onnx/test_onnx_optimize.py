@@ -1,0 +1,94 @@
+"""zole.onnx.optimize: the CPU rewrites change the graph, not the result, and keep the weights."""
+import collections
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+import torch.nn.functional as F
+
+from zole.models import build_model
+from zole.onnx.export import export_network
+from zole.onnx.optimize import (NCHWC_BLOCK, subpixel_weight, subpixel_weight_inverse,
+                                unfold_weights)
+
+
+def test_subpixel_weight_is_the_deconvolution():
+    """Four 2 x 2 phase convolutions of the padded input, cropped and interleaved, are the
+    4/2/1 deconvolution; checked in PyTorch, independently of the ONNX rewrite."""
+    torch.manual_seed(0)
+    x, weight = torch.randn(2, 5, 6, 7), torch.randn(5, 3, 4, 4)
+    expected = F.conv_transpose2d(x, weight, stride=2, padding=1)
+    phases = F.conv2d(x, torch.from_numpy(subpixel_weight(weight.numpy())), padding=1)
+    h, w = x.shape[2:]
+    crops = [phases[:, (2 * a + b) * 3:(2 * a + b + 1) * 3, a:a + h, b:b + w]
+             for a in (0, 1) for b in (0, 1)]
+    got = F.pixel_shuffle(torch.stack(crops, 2).reshape(2, 3 * 4, h, w), 2)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    assert np.array_equal(subpixel_weight_inverse(subpixel_weight(weight.numpy())),
+                          weight.numpy())
+
+
+def test_unfold_weights_restores_slices_and_phases():
+    rng = np.random.default_rng(0)
+    conv, deconv, bias = (rng.standard_normal(shape).astype(np.float32)
+                          for shape in ((4, 7, 3, 3), (6, 2, 4, 4), (2,)))
+    folded = {"c.weight/in_0_5": conv[:, :5], "c.weight/in_5_7": conv[:, 5:],
+              "d.weight/subpixel": subpixel_weight(deconv), "d.bias/subpixel": np.tile(bias, 4),
+              "unrelated/in_x_y": bias}
+    restored = unfold_weights(folded)
+    assert set(restored) == {"c.weight", "d.weight", "d.bias"}
+    assert np.array_equal(restored["c.weight"], conv)
+    assert np.array_equal(restored["d.weight"], deconv)
+    assert np.array_equal(restored["d.bias"], bias)
+
+
+def _run(model: onnx.ModelProto, feed):
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, feed)[0]
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    # width 0.25: Convolution2 .. 8 read whole blocks + 1 flow channel (257 .. 49), so the
+    # split applies to them; Convolution10 (16 + 8 + 1) stays
+    network = build_model("DispNetC", width=0.25).eval()
+    with torch.no_grad():
+        for name, parameter in network.named_parameters():
+            if name.endswith("bias"):
+                parameter.normal_(0.0, 0.1)
+    return network
+
+
+def test_rewrites_keep_the_result_and_the_weight_names(model):
+    plain = export_network(model, optimize=False)
+    optimized = export_network(model)
+    folded = export_network(model, fold_weights=True)
+    ops = {name: collections.Counter(node.op_type for node in graph.graph.node)
+           for name, graph in (("plain", plain), ("optimized", optimized), ("folded", folded))}
+    assert ops["plain"]["ConvTranspose"] == 10 and ops["optimized"]["ConvTranspose"] == 0
+    assert ops["optimized"]["DepthToSpace"] == 10
+    # Convolutions on a Concat split where the leading inputs fill whole blocks of 16: each
+    # iconv layer [skip, deconvN, flow] (Convolution10 at this width: [16], [8 + 1])
+    wide = {name.split("/")[0]: int(name.rsplit("_", 1)[1]) for name in
+            (tensor.name for tensor in folded.graph.initializer) if "/in_0_" in name}
+    iconv = {name for name, _, _ in model.caffe_layers() if model.layer_spec(name).role == "iconv"}
+    assert set(wide) == {name + ".weight" for name in iconv}
+    assert all(channels % NCHWC_BLOCK == 0 for channels in wide.values())
+    keys = set(model.state_dict()) - {"mean"}
+    assert {tensor.name for tensor in optimized.graph.initializer} == keys
+    folded_names = {tensor.name for tensor in folded.graph.initializer}
+    assert any(name.endswith("/subpixel") for name in folded_names)
+    arrays = {t.name: onnx.numpy_helper.to_array(t) for t in folded.graph.initializer}
+    arrays.update(unfold_weights(arrays))
+    for key in keys:
+        assert np.array_equal(arrays[key], model.state_dict()[key].numpy()), key
+
+    torch.manual_seed(1)
+    feed = {"img0": torch.randn(1, 3, 64, 192).numpy(), "img1": torch.randn(1, 3, 64, 192).numpy()}
+    reference = _run(plain, feed)
+    assert np.abs(reference).max() > 0.1
+    for graph in (optimized, folded):
+        np.testing.assert_allclose(_run(graph, feed), reference, rtol=1e-4, atol=1e-4)

@@ -1,0 +1,130 @@
+"""zole.onnx_runtime: the torch-free session, pairing of folders and the disparity writers
+(read back with zole.data.io, which the runtime cannot import)."""
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper
+
+from zole.data.io import (KITTI_DISPARITY_SCALE, colorize_disparity as data_colorize,
+                          read_kitti_disparity, read_pfm)
+from zole.models import build_model
+from zole.onnx.export import export_onnx
+from zole.onnx_runtime import (KITTI_DISPARITY_SCALE as RUNTIME_KITTI_SCALE, OnnxModelError,
+                               StereoSession, colorize_disparity, find_pairs, write_disparity)
+
+
+@pytest.fixture(scope="module")
+def deploy_model(tmp_path_factory):
+    torch.manual_seed(0)
+    model = build_model("DispNetC", width=0.125).eval()
+    with torch.no_grad():
+        model.Convolution11.weight.mul_(40.0)
+    return export_onnx(model, tmp_path_factory.mktemp("runtime") / "deploy.onnx")
+
+
+def test_imports_without_torch():
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "import zole.onnx_runtime, zole.cli\n"
+            "assert sys.modules['torch'] is None\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'zole'))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "['zole', 'zole.cli', 'zole.onnx_runtime']"
+
+
+def test_writers_read_back_with_zole_data_io(tmp_path):
+    rng = np.random.default_rng(0)
+    disp = (rng.random((7, 9)) * 80).astype(np.float32)
+    disp[0, 0] = -0.3   # a network can predict slightly negative disparity
+    write_disparity(tmp_path / "d.pfm", disp)
+    assert np.array_equal(read_pfm(tmp_path / "d.pfm"), disp)
+    write_disparity(tmp_path / "d.png", disp)
+    raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16
+    back = read_kitti_disparity(tmp_path / "d.png")
+    assert np.abs(back[1:] - disp[1:]).max() <= 0.5 / KITTI_DISPARITY_SCALE
+    assert back[0, 0] == 1 / KITTI_DISPARITY_SCALE  # clipped to the smallest valid value
+    write_disparity(tmp_path / "d.npy", disp)
+    assert np.array_equal(np.load(tmp_path / "d.npy"), disp)
+    assert RUNTIME_KITTI_SCALE == KITTI_DISPARITY_SCALE
+    disp[2, 3] = np.nan
+    assert np.array_equal(colorize_disparity(disp), data_colorize(disp))
+    with pytest.raises(ValueError, match="unknown disparity format '.tif'"):
+        write_disparity(tmp_path / "d.tif", disp)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        write_disparity(tmp_path / "absent" / "d.pfm", disp)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        write_disparity(tmp_path / "n.png", disp)
+
+
+def _touch_images(folder, names):
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:  # the pairing reads names only
+        (folder / name).write_bytes(b"")
+
+
+def test_find_pairs(tmp_path):
+    _touch_images(tmp_path / "a" / "left", ["x.png", "y.jpg"])
+    _touch_images(tmp_path / "a" / "right", ["x.png", "y.png"])
+    assert [p[0] for p in find_pairs(pairs_dir=tmp_path / "a")] == ["x", "y"]
+    assert find_pairs(tmp_path / "a" / "left", tmp_path / "a" / "right")[1][1].name == "y.jpg"
+    _touch_images(tmp_path / "b", ["s1_L.png", "s1_R.png", "s2_l.png", "s2_r.png", "notes.txt"])
+    pairs = find_pairs(pairs_dir=tmp_path / "b")
+    assert [(n, l.name, r.name) for n, l, r in pairs] == [("s1", "s1_L.png", "s1_R.png"),
+                                                          ("s2", "s2_l.png", "s2_r.png")]
+    _touch_images(tmp_path / "c", ["s1_L.png"])
+    with pytest.raises(ValueError, match="1 image.* without their other view: s1"):
+        find_pairs(pairs_dir=tmp_path / "c")
+    (tmp_path / "d").mkdir()
+    with pytest.raises(ValueError, match="no stereo pairs found"):
+        find_pairs(pairs_dir=tmp_path / "d")
+    with pytest.raises(FileNotFoundError, match="image folder not found"):
+        find_pairs(tmp_path / "absent", tmp_path / "a" / "right")
+
+
+def test_zoom_is_resize_run_resize_back(deploy_model):
+    session = StereoSession(deploy_model, threads=1)
+    rng = np.random.default_rng(1)
+    left = cv2.resize(rng.integers(0, 256, (20, 30, 3), dtype=np.uint8), (90, 60))
+    right = np.ascontiguousarray(np.roll(left, -3, axis=1))
+    zoomed = [cv2.resize(view, (135, 90), interpolation=cv2.INTER_LINEAR)
+              for view in (left, right)]
+    expected = cv2.resize(session.run(*zoomed), (90, 60), interpolation=cv2.INTER_LINEAR) / 1.5
+    got = session.predict(left, right, zoom=1.5)
+    assert got.shape == (60, 90) and got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(got, session.predict(left, right))
+    with pytest.raises(ValueError, match="zoom must be a positive finite number"):
+        session.predict(left, right, zoom=0)
+
+
+def test_session_refuses_bad_models_and_inputs(tmp_path, deploy_model):
+    (tmp_path / "junk.onnx").write_bytes(b"this is not an ONNX model")
+    with pytest.raises(OnnxModelError, match="junk.onnx: not a loadable ONNX model"):
+        StereoSession(tmp_path / "junk.onnx")
+    with pytest.raises(FileNotFoundError, match="ONNX model not found"):
+        StereoSession(tmp_path / "absent.onnx")
+    identity = helper.make_model(helper.make_graph(
+        [helper.make_node("Identity", ["x"], ["y"])], "other",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])]),
+        opset_imports=[helper.make_opsetid("", 18)])
+    identity.ir_version = 9
+    onnx.save(identity, str(tmp_path / "other.onnx"))
+    with pytest.raises(OnnxModelError, match=r"has inputs \['x'\] and outputs \['y'\]; a zole "
+                                             "deploy model has inputs left, right"):
+        StereoSession(tmp_path / "other.onnx")
+    session = StereoSession(deploy_model, threads=1)
+    image = np.zeros((64, 80, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"left 80x64 and right 81x64 \(W x H\)"):
+        session.run(image, np.zeros((64, 81, 3), np.uint8))
+    with pytest.raises(ValueError, match="uint8 H x W x 3 BGR image.*float32"):
+        session.run(image.astype(np.float32), image)
+    with pytest.raises(ValueError, match="threads must be a positive integer"):
+        StereoSession(deploy_model, threads=0)

@@ -1,0 +1,48 @@
+"""Export a DispNetC/DispNetS checkpoint to ONNX: ``export_onnx.py [--checkpoint CKPT] --output M.onnx``.
+
+Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W x 3 BGR, any
+size; output ``disparity``: float32 N x H x W, positive, at the input size; see
+``zole.onnx_runtime``). ``--raw``: the bare network. ``--quantize int8``: static QDQ int8 for
+phones, calibrated on PhoneStereo("train") pairs. All logic is in ``zole.onnx.export``; user
+errors end in one line on stderr and exit code 2.
+"""
+import argparse
+
+from zole.checkpoint import DEFAULT_CHECKPOINT
+from zole.cli import run_cli
+from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET, export_checkpoint
+
+
+def main(argv) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split("\n", 2)[2])
+    parser.add_argument("--checkpoint", default=None,
+                        help=f"checkpoint in any zole format (default: {DEFAULT_CHECKPOINT})")
+    parser.add_argument("--output", required=True, help="the .onnx file to write")
+    parser.add_argument("--raw", action="store_true",
+                        help="export the bare network (inputs img0, img1: preprocessed float32 "
+                             "N x 3 x H x W, H and W multiples of 64; output predict_flow1)")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET,
+                        help=f"ONNX opset (default {DEFAULT_OPSET}; the deploy pipeline needs "
+                             ">= 18 for Resize antialias)")
+    parser.add_argument("--height", type=int, help="fix the input height (static shapes)")
+    parser.add_argument("--width", type=int, help="fix the input width (static shapes)")
+    parser.add_argument("--quantize", choices=["int8"], default=None,
+                        help="static int8 QDQ quantisation of the convolutions")
+    parser.add_argument("--calibration-pairs", type=int, default=DEFAULT_CALIBRATION_PAIRS,
+                        help="PhoneStereo('train') pairs to calibrate int8 ranges on "
+                             f"(default {DEFAULT_CALIBRATION_PAIRS})")
+    args = parser.parse_args(argv)
+    if (args.height is None) != (args.width is None):
+        raise ValueError("give both --height and --width for a static-shape export, or neither")
+    size = None if args.height is None else (args.height, args.width)
+    written = export_checkpoint(args.output, args.checkpoint, raw=args.raw, opset=args.opset,
+                                size=size, quantize=args.quantize,
+                                calibration_pairs=args.calibration_pairs)
+    print(f"wrote {written}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_cli(main)
