@@ -68,7 +68,8 @@ def synthetic_scene(batch, height, width, seed=0, device="cpu"):
     (sigma 0.3); pred: curr plus noise (sigma 0.5).
     """
     g = torch.Generator().manual_seed(seed)
-    y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij")
+    y, x = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32),
+                          indexing="ij")
     disparity = torch.empty(batch, 1, height, width)
     left = torch.empty(batch, 3, height, width)
     for b in range(batch):
@@ -203,7 +204,8 @@ def _peak_extra_mb(case, inputs, device):
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "inputs.pt")
         torch.save(tuple(t.cpu() for t in inputs), path)
-        command = [sys.executable, os.path.abspath(__file__), "--memory-child", path, case, str(torch.get_num_threads())]
+        command = [sys.executable, os.path.abspath(__file__), "--memory-child", path, case,
+                   str(torch.get_num_threads())]
         result = subprocess.run(command, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"memory measurement of {case} failed:\n{result.stderr}")

@@ -126,10 +126,13 @@ def _check_inputs(pred, left, curr, fine):
             )
     for name, blob in (("pred", pred), ("curr", curr), ("fine", fine)):
         if blob.shape[1] != 1:
-            raise ValueError(f"GraphLaplacian: {name} must have 1 channel (B x 1 x H x W), got shape {tuple(blob.shape)}")
+            raise ValueError(
+                f"GraphLaplacian: {name} must have 1 channel (B x 1 x H x W), got shape {tuple(blob.shape)}"
+            )
     if left.shape[1] not in (1, 3):
         raise ValueError(
-            f"GraphLaplacian: left must be B x 3 x H x W (BGR) or B x 1 x H x W (gray), got shape {tuple(left.shape)}"
+            "GraphLaplacian: left must be B x 3 x H x W (BGR) or B x 1 x H x W (gray), "
+            f"got shape {tuple(left.shape)}"
         )
     for name, blob in blobs:
         # min and max are NaN if any value is NaN and +-inf if any is infinite; one pass, no
@@ -138,7 +141,9 @@ def _check_inputs(pred, left, curr, fine):
             continue
         low, high = torch.aminmax(blob.detach())
         if not (math.isfinite(low.item()) and math.isfinite(high.item())):
-            raise ValueError(f"GraphLaplacian: {name} contains NaN or inf; the graph needs finite exemplars and disparities")
+            raise ValueError(
+                f"GraphLaplacian: {name} contains NaN or inf; the graph needs finite exemplars and disparities"
+            )
 
 
 def exemplars(left, curr, fine, w_left, w_curr, w_fine, dtype):
@@ -355,7 +360,8 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated
                 break  # offsets are sorted by l^2: no later offset has an edge in this chunk
             (ra, ca), (rb, cb) = _pair_slices(p, dy, dx)
             h, w = ra.stop - ra.start, ca.stop - ca.start
-            diff = torch.sub(x[:, ra, ca, :live], x[:, rb, cb, :live], out=diff_buf[: 4 * h * w * live].view(4, h, w, live))
+            diff_out = diff_buf[: 4 * h * w * live].view(4, h, w, live)
+            diff = torch.sub(x[:, ra, ca, :live], x[:, rb, cb, :live], out=diff_out)
             d2 = _pair_d2_(diff[:3], al2)  # in diff[0]
             sat = min(chunk_saturated, live)
             if sat < live:
@@ -394,7 +400,9 @@ def _prefix_at_least(descending, value):
     return lo
 
 
-def _graph_laplacian_forward(pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree, want_grad):
+def _graph_laplacian_forward(
+    pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree, want_grad
+):
     """Returns (loss, dloss/dpred) in the work dtype; dloss/dpred is None unless want_grad."""
     dtype = _work_dtype(pred.dtype)
     p = patch_size
@@ -449,19 +457,25 @@ class GraphLaplacianFunction(torch.autograd.Function):
         return bottom_diff, None, None, None, None, None, None, None, None, None
 
 
-def graph_laplacian_loss(pred, left, curr, fine, patch_size=20, alpha=0.2, w_left=0.3, w_curr=1.0, w_fine=0.8, min_degree=4):
+def graph_laplacian_loss(
+    pred, left, curr, fine, patch_size=20, alpha=0.2, w_left=0.3, w_curr=1.0, w_fine=0.8, min_degree=4
+):
     """Mean over patches of the graph Laplacian regulariser s^T L s (see the module docstring).
 
     pred, curr, fine: B x 1 x H x W; left: B x 3 x H x W BGR 0..255 or B x 1 x H x W gray.
     Returns a 0-dim tensor; only pred receives a gradient (2 L s / n_patches).
     """
     if torch.is_grad_enabled() and isinstance(pred, torch.Tensor) and pred.requires_grad:
-        return GraphLaplacianFunction.apply(pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree)
+        return GraphLaplacianFunction.apply(
+            pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree
+        )
     # No gradient wanted (inference, torch.no_grad()): skip accumulating L s. The Function
     # cannot tell by itself: its forward always runs with grad mode off.
     _check_parameters(patch_size, alpha, w_left, w_curr, w_fine, min_degree)
     _check_inputs(pred, left, curr, fine)
-    loss, _ = _graph_laplacian_forward(pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree, False)
+    loss, _ = _graph_laplacian_forward(
+        pred, left, curr, fine, patch_size, alpha, w_left, w_curr, w_fine, min_degree, False
+    )
     return loss.to(pred.dtype)
 
 
@@ -484,7 +498,8 @@ class GraphLaplacianLayer(nn.Module):
 
     def forward(self, pred, left, curr, fine):
         return graph_laplacian_loss(
-            pred, left, curr, fine, self.patch_size, self.alpha, self.w_left, self.w_curr, self.w_fine, self.min_degree
+            pred, left, curr, fine,
+            self.patch_size, self.alpha, self.w_left, self.w_curr, self.w_fine, self.min_degree,
         )
 
     def extra_repr(self):
@@ -494,7 +509,9 @@ class GraphLaplacianLayer(nn.Module):
         )
 
 
-def graph_laplacian_reference(pred, left, curr, fine, patch_size=20, alpha=0.2, w_left=0.3, w_curr=1.0, w_fine=0.8, min_degree=4):
+def graph_laplacian_reference(
+    pred, left, curr, fine, patch_size=20, alpha=0.2, w_left=0.3, w_curr=1.0, w_fine=0.8, min_degree=4
+):
     """Slow, obviously-correct definition: a Python loop over patches building each dense L = D - A.
 
     Differentiable by autograd (its gradient w.r.t. pred is 2 L s / n_patches). Same blobs and
@@ -525,7 +542,8 @@ def graph_laplacian_reference(pred, left, curr, fine, patch_size=20, alpha=0.2, 
                 # eps^2: for every vertex, the min_degree-th smallest d^2 to another vertex; the max.
                 others = d2[off_diagonal.to(d2.device)].reshape(p * p, p * p - 1)
                 eps2 = others.sort(dim=1).values[:, min_degree - 1].max()
-                adjacency = torch.where((d2 <= eps2) & off_diagonal.to(d2.device), torch.exp(-d2), torch.zeros_like(d2))
+                edges = (d2 <= eps2) & off_diagonal.to(d2.device)
+                adjacency = torch.where(edges, torch.exp(-d2), torch.zeros_like(d2))
                 laplacian = torch.diag(adjacency.sum(dim=1)) - adjacency
                 s = s_map[window].reshape(-1)
                 # L 1 = 0, so s^T L s = (s - c)^T L (s - c) for any c: centring keeps the quadratic

@@ -44,7 +44,7 @@ __all__ = [
     "META_QUANTIZATION", "DEPLOY_LAYOUT", "RAW_LAYOUT", "KITTI_DISPARITY_SCALE",
     "OnnxModelError", "StereoSession", "session_options", "read_image", "read_pair",
     "find_pairs", "write_disparity", "write_pfm", "write_kitti_png", "colorize_disparity",
-    "write_colorized",
+    "write_colorized", "DISPARITY_WRITERS", "IMAGE_SUFFIXES",
 ]
 
 DEPLOY_INPUTS = ("left", "right")

@@ -33,14 +33,17 @@ def _scene(batch, height, width, dtype, gray=False, seed=0):
         disparity[b, 0] = 10 + 0.05 * x + 0.1 * y
         image[b] = torch.rand(3, 1, 1, generator=g, dtype=dtype) * 200 + 20
         for _ in range(4):
-            cy, cx, ry, rx = (torch.rand(4, generator=g, dtype=dtype) * torch.tensor([height, width, 8, 8], dtype=dtype)).tolist()
+            scale = torch.tensor([height, width, 8, 8], dtype=dtype)
+            cy, cx, ry, rx = (torch.rand(4, generator=g, dtype=dtype) * scale).tolist()
             inside = ((y - cy).abs() <= ry + 2) & ((x - cx).abs() <= rx + 2)
-            disparity[b, 0] = torch.where(inside, 20 + 40 * torch.rand((), generator=g, dtype=dtype), disparity[b, 0])
+            near = 20 + 40 * torch.rand((), generator=g, dtype=dtype)
+            disparity[b, 0] = torch.where(inside, near, disparity[b, 0])
             image[b] = torch.where(inside, torch.rand(3, 1, 1, generator=g, dtype=dtype) * 200 + 20, image[b])
     left = (image + 3 * torch.randn(image.shape, generator=g, dtype=dtype)).clamp(0, 255)
     if gray:
         left = left.mean(dim=1, keepdim=True)
-    blur = torch.nn.functional.avg_pool2d(torch.nn.functional.pad(disparity, (2, 2, 2, 2), mode="replicate"), 5, stride=1)
+    padded = torch.nn.functional.pad(disparity, (2, 2, 2, 2), mode="replicate")
+    blur = torch.nn.functional.avg_pool2d(padded, 5, stride=1)
     curr = blur + 2 * torch.sin(x / 3) * torch.cos(y / 4)
     fine = disparity + 0.3 * torch.randn(disparity.shape, generator=g, dtype=dtype)
     pred = curr + 0.5 * torch.randn(curr.shape, generator=g, dtype=dtype)
@@ -94,13 +97,21 @@ def test_saturated_patches_match_reference(dtype):
     torch.testing.assert_close(grad, ref_grad, rtol=RTOL[dtype], atol=RTOL[dtype] * ref_grad.abs().max().item())
 
 
-def test_chunking_and_dense_fallback_match_reference(monkeypatch):
-    # Tiny chunks exercise the chunk boundaries; min_degree above the 24 certified neighbours of
-    # the 5 x 5 neighbourhood forces every vertex through the dense-row fallback.
+@pytest.mark.parametrize("near_radius, seeds", [(2, 2), (1, 1)])
+def test_chunking_and_dense_fallback_match_reference(monkeypatch, near_radius, seeds):
+    # Tiny chunks exercise the chunk boundaries; min_degree above the certified neighbours of
+    # the near neighbourhood forces every vertex through the dense-row fallback. The speed knobs
+    # (near radius, seed vertices) must not change the result.
     monkeypatch.setattr(graph_laplacian_module, "_CHUNK_PATCHES", 3)
     monkeypatch.setattr(graph_laplacian_module, "_CHUNK_ROWS", 7)
+    monkeypatch.setattr(graph_laplacian_module, "_NEAR_RADIUS", near_radius)
+    monkeypatch.setattr(graph_laplacian_module, "_SEED_VERTICES", seeds)
     pred, left, curr, fine = _scene(2, 26, 31, torch.float64, seed=11)
-    for params in (dict(patch_size=6, min_degree=4), dict(patch_size=6, min_degree=30), dict(patch_size=4, min_degree=15)):
+    for params in (
+        dict(patch_size=6, min_degree=4),
+        dict(patch_size=6, min_degree=30),
+        dict(patch_size=4, min_degree=15),  # complete graph: eps is every vertex's farthest distance
+    ):
         loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
         ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, **params)
         torch.testing.assert_close(loss, ref_loss, rtol=1e-10, atol=0)
@@ -159,7 +170,10 @@ def test_gradcheck_float64():
     pred, left, curr, fine = _scene(1, 9, 8, torch.float64, seed=5)
     pred = pred.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(
-        lambda s: graph_laplacian_loss(s, left, curr, fine, patch_size=4, min_degree=3), (pred,), eps=1e-6, atol=1e-7
+        lambda s: graph_laplacian_loss(s, left, curr, fine, patch_size=4, min_degree=3),
+        (pred,),
+        eps=1e-6,
+        atol=1e-7,
     )
 
 
@@ -177,16 +191,20 @@ def test_loss_weight_scales_gradient_and_only_pred_gets_one():
 
 def test_layer_holds_caffe_parameters_and_matches_functional():
     layer = GraphLaplacianLayer()
-    assert (layer.patch_size, layer.alpha, layer.w_left, layer.w_curr, layer.w_fine, layer.min_degree) == (20, 0.2, 0.3, 1.0, 0.8, 4)
+    held = (layer.patch_size, layer.alpha, layer.w_left, layer.w_curr, layer.w_fine, layer.min_degree)
+    assert held == (20, 0.2, 0.3, 1.0, 0.8, 4)
     pred, left, curr, fine = _scene(1, 40, 40, torch.float32, seed=2)
     assert torch.equal(layer(pred, left, curr, fine), graph_laplacian_loss(pred, left, curr, fine))
     custom = GraphLaplacianLayer(patch_size=8, alpha=0.4, w_left=0.2, w_curr=0.9, w_fine=0.7, min_degree=6)
-    expected = graph_laplacian_loss(pred, left, curr, fine, patch_size=8, alpha=0.4, w_left=0.2, w_curr=0.9, w_fine=0.7, min_degree=6)
+    expected = graph_laplacian_loss(
+        pred, left, curr, fine, patch_size=8, alpha=0.4, w_left=0.2, w_curr=0.9, w_fine=0.7, min_degree=6
+    )
     assert torch.equal(custom(pred, left, curr, fine), expected)
 
 
 def _grid():
-    y, x = torch.meshgrid(torch.arange(20, dtype=torch.float64), torch.arange(20, dtype=torch.float64), indexing="ij")
+    axis = torch.arange(20, dtype=torch.float64)
+    y, x = torch.meshgrid(axis, axis, indexing="ij")
     return y, x, 1.5 * torch.sin(0.9 * x + 1.7 * y)  # a little image texture
 
 

@@ -56,9 +56,10 @@ def exported(tmp_path_factory):
     return model, path, StereoSession(path, threads=1)
 
 
-# (H, W): not multiples of 64, smaller than 64 (the output resize then shrinks: antialias),
-# one axis growing and the other shrinking, a multiple of 64 other than TRACE_SIZE.
-@pytest.mark.parametrize("size", [(100, 141), (37, 53), (200, 50), (64, 256)])
+# (H, W): not multiples of 64; under 32 px (predict_flow1, 32 x 32, then shrinks to the input
+# size: antialias); one axis shrinking (24 < 32) and the other growing; a multiple of 64 other
+# than TRACE_SIZE.
+@pytest.mark.parametrize("size", [(100, 141), (20, 28), (24, 150), (64, 256)])
 def test_deploy_pipeline_matches_pytorch(exported, size):
     model, _, session = exported
     assert size != TRACE_SIZE
@@ -90,6 +91,11 @@ def test_graph_is_standard_onnx_with_metadata(exported):
     assert [item.name for item in proto.graph.output] == [DEPLOY_OUTPUT]
     # every weight under its state_dict name, the mean included
     assert {tensor.name for tensor in proto.graph.initializer} == set(model.state_dict())
+    ops = [node.op_type for node in proto.graph.node]
+    correlation = [node.op_type for node in proto.graph.node if node.name.startswith("/corr/")]
+    # Correlation1D is one MatMul for all 81 displacements, no per-displacement chains
+    assert ops.count("MatMul") == correlation.count("MatMul") == 1
+    assert correlation.count("Slice") <= 3 and correlation.count("Mul") <= 4
     resizes = [node for node in proto.graph.node if node.op_type == "Resize"]
     assert len(resizes) == 3
     for node in resizes:
