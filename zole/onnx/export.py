@@ -85,6 +85,10 @@ def export_network(model: nn.Module, opset: int = DEFAULT_OPSET,
     (``fold_weights``, for the quantiser) or computed in the graph from the state_dict-named
     initializers (default). ``model`` is left in its mode."""
     size = _check_size(size, raw=True)
+    tensors = list(model.parameters()) + list(model.buffers())
+    if any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
+        raise ValueError("ONNX export takes a float32 model on the CPU; call "
+                         "model.float().cpu() first")
     height, width = size or TRACE_SIZE
     dummy = tuple(torch.zeros(1, 3, height, width) for _ in RAW_INPUTS)
     dynamic = None if size else {
