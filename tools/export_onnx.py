@@ -1,4 +1,7 @@
-"""Export a DispNetC/DispNetS checkpoint to ONNX: ``export_onnx.py [--checkpoint CKPT] --output M.onnx``.
+"""Export a DispNetC/DispNetS checkpoint to ONNX for onnxruntime and phones.
+
+    export_onnx.py [--checkpoint CKPT] --output M.onnx [--raw] [--opset 18]
+                   [--height H --width W] [--quantize int8 [--calibration-pairs 32]]
 
 Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W x 3 BGR, any
 size; output ``disparity``: float32 N x H x W, positive, at the input size; see

@@ -2,7 +2,8 @@
 
     infer_onnx.py --model M.onnx --left L.png --right R.png --output D.pfm [--colorize D_vis.png]
     infer_onnx.py --model M.onnx --left-dir L/ --right-dir R/ --output-dir OUT/ [--format png]
-    infer_onnx.py --model M.onnx --pairs-dir P/ --output-dir OUT/    (P/left, P/right or NAME_L/NAME_R)
+    infer_onnx.py --model M.onnx --pairs-dir P/ --output-dir OUT/
+                  (P/ holds left/ and right/, or NAME_L.png and NAME_R.png files)
 
 Outputs are POSITIVE left-view disparity in pixels: ``.pfm`` (float32), ``.npy`` (float32) or
 ``.png`` (16-bit KITTI style, value = disparity x 256). ``--zoom r`` runs the model on the pair

@@ -174,8 +174,8 @@ def test_missing_file_and_unknown_extension(tmp_path):
     with pytest.raises(FileNotFoundError, match="no such checkpoint file"):
         read_checkpoint(tmp_path / "absent.pt")
     with pytest.raises(CheckpointError, match=r"unknown checkpoint extension \(known: .pt, "
-                                              r".caffemodel, .caffemodel.h5, .h5\)"):
-        load_any(tmp_path / "weights.onnx")
+                                              r".caffemodel, .caffemodel.h5, .h5"):
+        load_any(tmp_path / "weights.tflite")
 
 
 def test_save_any_refuses_a_state_dict_of_another_model(tmp_path, model):

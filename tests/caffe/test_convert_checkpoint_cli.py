@@ -57,7 +57,7 @@ def main():
 
 @pytest.mark.parametrize("make_args, message", [
     (lambda d: (d / "corrupt.caffemodel", d / "out.pt"), "not a valid binary Caffe model"),
-    (lambda d: (d / "corrupt.caffemodel", d / "out.onnx"), "unknown checkpoint extension"),
+    (lambda d: (d / "corrupt.caffemodel", d / "out.tflite"), "unknown checkpoint extension"),
     (lambda d: (d / "corrupt.pt", d / "out.h5"), "not a readable PyTorch checkpoint"),
     (lambda d: (d / "mismatch.caffemodel", d / "out.pt"), "conv2 blob 0 (weight): 1x1 in"),
     (lambda d: (d / "corrupt.caffemodel", d / "absent" / "out.pt"), "does not exist"),

@@ -46,7 +46,8 @@ def test_user_errors_in_process(main, checkpoint, tmp_path, capsys, monkeypatch)
     monkeypatch.setattr(export_module, "DEFAULT_CHECKPOINT", tmp_path / "zole_dispnetc.pt")
     cases = [
         (["--output", str(tmp_path / "a.onnx")], "(the shipped model is written by the training"),
-        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.pt")], "must end in .onnx"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.pt")],
+         "must end in .onnx"),
         (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"), "--height", "64"],
          "give both --height and --width"),
         (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"), "--raw",

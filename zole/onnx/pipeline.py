@@ -5,8 +5,9 @@
 deploy net and ``zole.inference._deploy`` compute (blob names of the new nodes in brackets)::
 
     left, right          uint8 N x H x W x 3 (BGR, NHWC: what cv2.imread gives)
-    Cast, Transpose      float N x 3 x H x W                            [deploy/left_nchw]
-    Mul 1/255, Sub mean  x 1/255 - mean (Eltwise coeff 1/255, img0s_aug blob 2)
+    Cast, Mul 1/255      float N x H x W x 3
+    Sub mean             x 1/255 - mean (Eltwise coeff 1/255, img0s_aug blob 2)
+    Transpose            float N x 3 x H x W                            [deploy/left_nchw]
     adapted (aH, aW)     ceil(H / 64) 64, ceil(W / 64) 64 from Shape   [deploy/adapted_size]
     Resize               -> img0, img1: N x 3 x aH x aW                 (the network's inputs)
     network              -> predict_flow1: N x 1 x aH/2 x aW/2, negative disparity
@@ -19,7 +20,13 @@ exclude_outside 1`` (opset 18): this is PyTorch's ``F.interpolate(bilinear, alig
 antialias=shrinking)`` of ``zole.inference.resample``: ONNX's antialias only acts on an axis
 that shrinks (the triangle of width in/out there, plain bilinear on an axis that grows), and
 ``exclude_outside`` drops and renormalises the taps beyond the border as PyTorch does. The
-input resize only ever enlarges; the output resize shrinks for images under 64 px.
+input resize only ever enlarges; the output resize shrinks for images under 32 px.
+
+The mean is subtracted in NHWC, from the 3-vector tiled along a row (1 x 1 x W x 3,
+``deploy/mean_row``): onnxruntime broadcasts that over H in long contiguous runs, while a
+1 x 3 x 1 x 1 (or 3-element) operand costs one small loop per pixel, and onnxruntime moves the
+subtraction to NHWC by itself when the convolutions run in int8 (NHWC kernels): 4.5 ms
+instead of 20 ms for a 768 x 768 image, same values.
 """
 from __future__ import annotations
 
@@ -84,11 +91,18 @@ def _deploy_nodes(pre: _Nodes, post: _Nodes) -> None:
     out_size = pre.add("Concat", [batch, one, size], "output_size", axis=0)
 
     scale = pre.constant("input_scale", np.array(INPUT_SCALE, dtype=np.float32))
+    mean_pixel = pre.add("Reshape", [MEAN_INITIALIZER, pre.constant("pixel_shape",
+                                                                    _ints(1, 1, 1, 3))],
+                         "mean_pixel")
+    row_repeats = pre.add("Concat", [one, one, pre.add("Slice", [shape, two, three],
+                                                       "input_width"), one],
+                          "row_repeats", axis=0)
+    mean_row = pre.add("Tile", [mean_pixel, row_repeats], "mean_row")      # 1 x 1 x W x 3
     for view, blob in zip(DEPLOY_INPUTS, RAW_INPUTS):
         image = pre.add("Cast", [view], f"{view}_float", to=TensorProto.FLOAT)
-        image = pre.add("Transpose", [image], f"{view}_nchw", perm=[0, 3, 1, 2])
         image = pre.add("Mul", [image, scale], f"{view}_scaled")
-        image = pre.add("Sub", [image, MEAN_INITIALIZER], f"{view}_nomean")
+        image = pre.add("Sub", [image, mean_row], f"{view}_nomean")
+        image = pre.add("Transpose", [image], f"{view}_nchw", perm=[0, 3, 1, 2])
         pre.add("Resize", [image, "", "", net_size], blob, **RESIZE_ATTRIBUTES)
 
     flow = post.add("Resize", [RAW_OUTPUT, "", "", out_size], "flow_resized",

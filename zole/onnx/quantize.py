@@ -12,10 +12,12 @@ views), so that int8 tensors flow from one convolution to the next without a
 DequantizeLinear / QuantizeLinear round trip. The preprocessing, both Resizes, the
 correlation (a MatMul, Pad, Reshape, Slice chain on conv2's features), the last convolution
 (``predict_flow1``: as uint8 its range of some 60 px would be cut into 0.25 px steps) and the
-final scaling stay float32 (``float_nodes``). The export is made with ``fold_weights=True`` so that the quantiser sees every
+final scaling stay float32 (``float_nodes``). (Keeping conv1, on 3 channels, float as well
+was tried: its int8 kernel is slower, but the layout changes around a float conv1 cost as much.)
+The export is made with ``fold_weights=True`` so that the quantiser sees every
 convolution weight as an initializer and quantises it per channel (``zole.onnx.optimize``).
 
-``evaluate_quantization`` measures what the brief of this code asks: the EPE of both models on
+``evaluate_quantization``: the EPE of both models on
 ``PhoneStereo("test")`` against ``PhoneGroundTruth("test")`` and their median latency.
 """
 from __future__ import annotations
