@@ -10,8 +10,8 @@ A zole checkpoint is a ``torch.save``d dict that ``torch.load(path, weights_only
      "metadata": {"source", "training", "zole_version", "created", ...}}
 
 ``FORMATS`` maps file extensions to readers and writers (``.pt``, ``.caffemodel``,
-``.caffemodel.h5`` / ``.h5``, ``.onnx``: ``zole.onnx``); ``load_any``/``save_any`` dispatch on it and
-``tools/convert_checkpoint.py`` is ``convert_checkpoint``. Another format is one more entry.
+``.caffemodel.h5`` / ``.h5``, ``.onnx``: ``zole.onnx``); ``load_any``/``save_any`` dispatch on
+it and ``tools/convert_checkpoint.py`` is ``convert_checkpoint``. Another format is one more entry.
 Every file is written atomically (``atomic_write``): a failed write leaves no partial file and
 keeps whatever was at the path before.
 """

@@ -39,6 +39,8 @@ def test_refuses_what_it_does_not_implement():
         ExportCorrelation1D(4, 4)(torch.zeros(1, 4, 2, 9), torch.zeros(1, 4, 2, 8))
 
 
+# the input check's comparison becomes a trace constant; the exporter's constant-folding notice
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning", "ignore:Constant folding")
 def test_onnx_graph_runs_at_other_sizes_with_few_large_ops():
     layer = ExportCorrelation1D(40, 40)
     buffer = io.BytesIO()

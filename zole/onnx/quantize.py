@@ -23,6 +23,7 @@ convolution weight as an initializer and quantises it per channel (``zole.onnx.o
 from __future__ import annotations
 
 import json
+import logging
 import statistics
 import tempfile
 import time
@@ -71,6 +72,14 @@ class PhoneCalibrationReader(CalibrationDataReader):
         self.index = 0
 
 
+class _NoPreprocessingAdvice(logging.Filter):
+    """Drops quantize_static's advice to run its shape-inference pre-processing: the export
+    already has every shape the quantiser needs (its own notice, not a problem of ours)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "pre-processing before quantization" not in record.getMessage()
+
+
 def _metadata(model: onnx.ModelProto) -> Dict[str, str]:
     return {prop.key: prop.value for prop in model.metadata_props}
 
@@ -98,12 +107,17 @@ def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRAT
     reader = PhoneCalibrationReader(calibration_pairs, **phone_options)
     with tempfile.TemporaryDirectory(prefix="zole_quantize_") as folder:
         quantized_path = Path(folder) / "int8.onnx"
-        quantize_static(str(float_model), str(quantized_path), reader,
-                        quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax,
-                        op_types_to_quantize=list(op_types),
-                        nodes_to_exclude=float_nodes(source))
+        advice = _NoPreprocessingAdvice()
+        logging.getLogger().addFilter(advice)
+        try:
+            quantize_static(str(float_model), str(quantized_path), reader,
+                            quant_format=QuantFormat.QDQ, per_channel=True,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            calibrate_method=CalibrationMethod.MinMax,
+                            op_types_to_quantize=list(op_types),
+                            nodes_to_exclude=float_nodes(source))
+        finally:
+            logging.getLogger().removeFilter(advice)
         quantized = onnx.load(str(quantized_path))
     recipe = {"method": "onnxruntime.quantization.quantize_static", "format": "QDQ",
               "weights": "int8 symmetric, per output channel", "activations": "uint8 asymmetric",
