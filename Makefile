@@ -19,6 +19,11 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) tools/train_zole.py
+	$(PY) tools/export_onnx.py --checkpoint runs/zole/best.pt --output runs/zole/zole.onnx
+	$(PY) tools/make_pairs.py --dataset phone --split test --count 2 --output runs/phone_pairs
+	$(PY) tools/infer_onnx.py --model runs/zole/zole.onnx --left-dir runs/phone_pairs/left \
+		--right-dir runs/phone_pairs/right --output-dir runs/zole/onnx_disparity \
+		--colorize-dir runs/zole/onnx_disparity
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_layers.py
