@@ -26,11 +26,11 @@ _FT3D_SPLIT = {"train": "TRAIN", "val": "TEST", "test": "TEST"}
 _SYNTHETIC_SPLIT = {"train": "train", "val": "test", "test": "test"}
 
 
-class _Renamed:
-    """The samples of ``dataset`` with ``domain`` forced (any reader can feed either role)."""
+class _View:
+    """Passes a wrapped dataset through (length, epochs, samples); subclasses change one thing."""
 
-    def __init__(self, dataset, domain):
-        self.dataset, self.domain = dataset, domain
+    def __init__(self, dataset):
+        self.dataset = dataset
 
     def __len__(self):
         return len(self.dataset)
@@ -39,6 +39,17 @@ class _Renamed:
         inner = getattr(self.dataset, "set_epoch", None)
         if callable(inner):
             inner(epoch)
+
+    def __getitem__(self, index):
+        return self.dataset[index]
+
+
+class _Renamed(_View):
+    """The samples with ``domain`` forced (any reader can feed either role)."""
+
+    def __init__(self, dataset, domain):
+        super().__init__(dataset)
+        self.domain = domain
 
     def __getitem__(self, index):
         sample = dict(self.dataset[index])
@@ -88,6 +99,8 @@ def make_dataset(kind: str, split: str = "train", root: Optional[str] = None,
 
 
 class _Hidden(_Renamed):
+    """Target-domain samples whose ground truth is withheld."""
+
     def __init__(self, dataset):
         super().__init__(dataset, DOMAIN_TARGET)
 
@@ -97,9 +110,11 @@ class _Hidden(_Renamed):
         return sample
 
 
-class _Subset(_Renamed):
+class _Subset(_View):
+    """The first ``count`` samples."""
+
     def __init__(self, dataset, count):
-        super().__init__(dataset, None)
+        super().__init__(dataset)
         self.count = count
 
     def __len__(self):
@@ -122,13 +137,7 @@ def make_ground_truth(kind: str, dataset, split: str = "test", num_pairs: Option
     return _OwnDisparity(dataset)
 
 
-class _OwnDisparity:
-    def __init__(self, dataset):
-        self.dataset = dataset
-
-    def __len__(self):
-        return len(self.dataset)
-
+class _OwnDisparity(_View):
     def __getitem__(self, index):
         return self.dataset[index]["disp"]
 

@@ -18,10 +18,9 @@ import torch
 
 from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
 from zole.config import PretrainConfig
-from zole.data import InMemoryCache, RandomCrop, SyntheticAugment, collate_stereo
+from zole.data import InMemoryCache, RandomCrop, SyntheticAugment
 from zole.data.factory import KINDS, make_dataset
-from zole.inference import predict_tensor
-from zole.metrics import disparity_metrics
+from zole.evaluation import evaluate, model_predictor
 from zole.models import build_model, compute_channel_mean
 
 from .engine import Trainer, build_optimizer, learning_rate, setup_distributed
@@ -90,15 +89,8 @@ def _validation(run: PretrainRun):
     return make_dataset(run.dataset, "test", run.root, run.val_pairs, run.image_size, run.seed)
 
 
-def validate_epe(model, dataset, device, batch_size: int = 8) -> dict:
-    """EPE and 3-px error of ``model`` (deploy pipeline) over a dataset with ground truth."""
-    preds, gts = [], []
-    for start in range(0, len(dataset), batch_size):
-        batch = collate_stereo([dataset[i] for i in range(start, min(len(dataset), start + batch_size))])
-        pred = predict_tensor(model, batch["left"].to(device), batch["right"].to(device))
-        preds.append(pred.cpu())
-        gts.append(batch["disp"])
-    metrics = disparity_metrics(torch.cat(preds), torch.cat(gts))
+def _disparity_errors(metrics: dict) -> dict:
+    """EPE and 3-px error of the synthetic validation pairs (the pretraining's criterion)."""
     return {"epe": metrics["epe"], "3px": metrics["3px"]}
 
 
@@ -148,7 +140,7 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     trainer = Trainer(model, optimizer, step, run.out, run.recipe.iterations,
                       lambda it: learning_rate(run.recipe.solver.lr, it, run.recipe.lr_steps,
                                                run.recipe.lr_gamma),
-                      validate=lambda: validate_epe(model, val_data, dist_info.device),
+                      validate=lambda: _disparity_errors(evaluate(model_predictor(model), val_data)),
                       val_every=run.val_every, best_key="epe", higher_is_better=False,
                       metadata=metadata, dist_info=dist_info, progress=progress,
                       description="pretrain")
@@ -159,4 +151,4 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     return trainer.run(stop_after=stop_after)
 
 
-__all__ = ["PretrainRun", "cpu_preset", "resolve_run", "pretrain", "validate_epe", "git_commit"]
+__all__ = ["PretrainRun", "cpu_preset", "resolve_run", "pretrain", "git_commit"]

@@ -31,10 +31,10 @@ from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
 from zole.config import ZoleConfig
-from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment, collate_stereo
+from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
 from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
-from zole.metrics import photometric_metrics
+from zole.evaluation import evaluate, model_predictor
 
 from .engine import Trainer, build_optimizer, setup_distributed
 from .losses import full_resolution
@@ -165,21 +165,9 @@ def make_step(run: ZoleRun, model, net, stream: BatchStream, dist_info):
     return step
 
 
-def make_validation(model, val_dataset, device, batch_size: int = 4):
-    """Mean PSNR and SSIM of the synthesised left image over the validation pairs."""
-
-    def validate():
-        psnrs, ssims = [], []
-        for start in range(0, len(val_dataset), batch_size):
-            batch = collate_stereo([val_dataset[i] for i in range(start, min(len(val_dataset), start + batch_size))])
-            pred = predict_tensor(model, batch["left"].to(device), batch["right"].to(device)).cpu()
-            metrics = photometric_metrics(batch["left"], batch["right"], pred)
-            psnrs.append(metrics["psnr"] * len(pred))
-            ssims.append(metrics["ssim"] * len(pred))
-        n = len(val_dataset)
-        return {"psnr": sum(psnrs) / n, "ssim": sum(ssims) / n}
-
-    return validate
+def _photometric(metrics: dict) -> dict:
+    """The paper's validation criterion: PSNR (and SSIM) of the synthesised left image."""
+    return {"psnr": metrics["psnr"], "ssim": metrics["ssim"]}
 
 
 def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progress: bool = True):
@@ -212,7 +200,7 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     }
     trainer = Trainer(model, optimizer, make_step(run, model, net, stream, dist_info), run.out,
                       cfg.iterations, lambda it: cfg.solver.lr,
-                      validate=make_validation(model, val, dist_info.device),
+                      validate=lambda: _photometric(evaluate(model_predictor(model), val)),
                       val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
                       metadata=metadata, dist_info=dist_info, progress=progress,
                       description=cfg.mode)
@@ -232,4 +220,4 @@ def frozen_biases(model) -> None:
 
 
 __all__ = ["MODES", "ZoleRun", "cpu_preset", "resolve_run", "train_zole", "make_step",
-           "make_validation", "frozen_biases"]
+           "frozen_biases"]
