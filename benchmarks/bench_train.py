@@ -3,9 +3,11 @@
 (`dispnetc-80`) at the same batch, half of it target pairs (issue target: ratio <= 1.5).
 
 The only extra work of a target pair over a synthetic pair is the zoomed forward (eq. 1,
-no gradient) and the graph Laplacian term. Medians of several iterations in one run.
+no gradient) and the graph Laplacian term. The two modes alternate iteration by iteration (a
+shared machine's changes of speed hit both alike); medians of several iterations in one run,
+and the spread of the per-iteration ratios.
 
-    python benchmarks/bench_train.py [--checkpoint CKPT] [--crop 256] [--batch 4] [--iterations 6]
+    python benchmarks/bench_train.py [--checkpoint CKPT] [--crop 256] [--batch 4] [--iterations 10]
 
 The model is the shipped checkpoint by default: the graph's cost depends on the disparities
 it is built from (the epsilon of each patch), so a random network would measure another case.
@@ -37,7 +39,7 @@ def main():
                              "graph's share is only indicative")
     parser.add_argument("--crop", type=int, default=256)
     parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--iterations", type=int, default=6)
+    parser.add_argument("--iterations", type=int, default=10)
     parser.add_argument("--threads", type=int, default=0)
     args = parser.parse_args()
     if args.threads:
@@ -58,23 +60,27 @@ def main():
             return np.ravel(np.stack([np.arange(n), n + np.arange(n)], 1))
 
     optimizer = torch.optim.Adam(model.parameters(), lr=0)
-    rows = {}
+    steps = {}
     for mode in ("dispnetc-80", "zole"):
         run = ZoleRun()
         run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, mode=mode, crop=size, batch_size=args.batch))
         data = synthetic if mode == "dispnetc-80" else Alternating(target, synthetic)
         stream = BatchStream(data, args.batch, 0, shuffle=False)
-        step = make_step(run, model, model, stream, Distributed())
-        times = []
-        for it in range(args.iterations + 1):
+        steps[mode] = make_step(run, model, model, stream, Distributed())
+    # The two modes alternate iteration by iteration, so that a change in the machine's speed
+    # (a shared host) affects both alike; each ratio below comes from one such run.
+    times = {mode: [] for mode in steps}
+    for it in range(args.iterations + 1):
+        for mode, step in steps.items():
             began = time.perf_counter()
             loss = step(it % 2)["loss"]
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
             if it:  # the first is warm-up
-                times.append(time.perf_counter() - began)
-        rows[mode] = statistics.median(times)
+                times[mode].append(time.perf_counter() - began)
+    rows = {mode: statistics.median(seconds) for mode, seconds in times.items()}
+    ratios = [z / d for z, d in zip(times["zole"], times["dispnetc-80"])]
     # the extra parts alone, on the target half of a batch
     batch = BatchStream(Alternating(target, synthetic), args.batch, 0, shuffle=False).batch(0)
     is_target = ~batch["is_synthetic"]
@@ -98,7 +104,9 @@ def main():
         print(f"{mode:<14}{seconds:>12.3f}")
     print(f"{'  zoom forward':<14}{statistics.median(zoom_times):>12.3f}")
     print(f"{'  graph f+b':<14}{statistics.median(graph_times):>12.3f}")
-    print(f"ratio zole / dispnetc-80: {rows['zole'] / rows['dispnetc-80']:.2f} (target <= 1.5)")
+    print(f"ratio zole / dispnetc-80: {rows['zole'] / rows['dispnetc-80']:.2f} (target <= 1.5); "
+          f"per iteration pair: median {statistics.median(ratios):.2f}, "
+          f"range {min(ratios):.2f} .. {max(ratios):.2f}")
 
 
 if __name__ == "__main__":

@@ -36,23 +36,35 @@ tested against.
 How the fast path stays exact and fast (dense, a 6 x 640 x 640 batch is 6144 graphs of
 400 x 400; see benchmarks/graph_laplacian_bench.py for the measured cost):
 
-* Layout: patches are the innermost dimension (4 x P x P x N), and the vertex pairs are visited
-  offset by offset, (dy, dx) with each unordered pair once (760 offsets for P = 20). Every step
-  is a long vectorised elementwise operation over all patches; no m x m matrix is ever stored.
+* Layout: patches are the innermost dimension (4 x P x P x N); no m x m matrix is ever stored,
+  and each unordered pair is visited once. Two sweeps visit the pairs, chosen per call by a
+  cost model (the result is the same up to the rounding of sums):
+  - offset by offset, (dy, dx) (760 offsets for P = 20), each step a long elementwise
+    operation over the exact pairs of that offset in all patches: the way for many patches
+    (the paper's 6 x 640 x 640 batch);
+  - in windows: one step takes one row offset dy and every dx of it at once, for a chunk of
+    patches, as 4 x (P - dy) x width x P x n pair slots read through a strided view of the
+    planes with padded columns (padding f_left = +inf: d^2 = inf, never an edge). The partners'
+    share of L s is a sum over a diagonal strided view of a zero-padded copy of w (s_a - s_b),
+    not a scatter. About 10x fewer steps for more slots: the way for few patches (a CPU
+    training crop), where per-operation overhead dominates.
+* alpha * l^2 <= d^2, so an offset whose alpha * l^2 exceeds a patch's eps^2 has no edge in that
+  patch. Patches are sorted by eps^2: each offset runs on the prefix of patches that can have
+  edges, and each window group reaches only the offsets its first (largest) eps^2 allows. How
+  patches are grouped and chunked is a speed choice; the pairs a window covers beyond a
+  patch's own reach are masked like any non-edge.
 * eps^2 is computed exactly, not estimated. Two vertices per patch with the lowest "soft degree"
   sum_j exp(-d_ij^2) over their 5 x 5 neighbourhood get an exact dense row (400 distances,
   partial selection by topk): their k-th distance is a lower bound b <= eps^2. A vertex that has
   >= k neighbours with d^2 <= b among its 5 x 5 neighbours has its k-th distance <= b and cannot
   raise the maximum; every other vertex gets a dense row too. The heuristics only decide how
   many rows are needed; no locality is assumed.
-* alpha * l^2 <= d^2, so an offset whose alpha * l^2 exceeds a patch's eps^2 has no edge in that
-  patch. Patches are sorted by eps^2 and each offset runs on the prefix that can have edges.
 * exp(-d^2) with d^2 > d2_max = floor(-log(tiny)) (87 in float32, 708 in float64) is a denormal
-  or 0: slow lanes that make exp ~50x slower on CPU. d^2 is clamped to d2_max before exp. Where
-  eps^2 >= d2_max ("saturated" patches) the exact eps^2 is not needed and the pairs beyond d2_max
-  get exp(-d2_max) instead of a smaller weight or 0: an absolute change below 1.7e-38 per pair
-  (the reference keeps the exact values; tests compare the two). Elsewhere edges are masked by
-  d^2 <= eps^2 exactly.
+  or 0: slow lanes that make exp ~50x slower on CPU. Edges are the pairs with
+  d^2 <= min(eps^2, d2_max); d^2 is clamped to d2_max before exp (the clamped pairs are masked).
+  Where eps^2 > d2_max ("saturated" patches) the exact eps^2 is not needed, and the pairs with
+  d2_max < d^2 <= eps^2 get weight 0 instead of exp(-d^2) < 1.7e-38: an absolute change below
+  1.7e-38 per pair (the reference keeps the exact values; tests compare the two).
 * Every d^2 is computed by the same sequence of float operations, ((q_left + q_curr) + q_fine)
   + alpha * l^2 with q_k = (f_k(i) - f_k(j))^2, so the pair that defines eps^2 and every tie at
   eps^2 compare bit for bit.
@@ -67,16 +79,25 @@ from torch import nn
 # ITU-R BT.601 luma weights in BGR order (OpenCV channel order, as the images are read).
 LUMA_BGR = (0.114, 0.587, 0.299)
 
-# Speed knobs only (results do not depend on them), tuned on the benchmark's synthetic scenes:
+# Speed knobs only (results do not depend on them, up to the rounding of sums), tuned on the
+# benchmark's synthetic scenes and on the shipped model's training crops:
 # Chebyshev radius of the neighbourhood that certifies a vertex's k-th distance is within the
 # bound of eps^2 (2: 5 x 5; about 1.5 % of the vertices then need a dense row), and the number of
 # seed vertices per patch whose exact k-th distance gives that bound.
 _NEAR_RADIUS = 2
 _SEED_VERTICES = 2
-# Patches per chunk: keeps each offset's temporaries at a few MiB (cache-sized, peak memory low).
+# Patches per chunk of the eps^2 search: keeps its temporaries at a few MiB (peak memory low).
 _CHUNK_PATCHES = 512
 # Dense rows (vertices) per chunk when computing exact k-th nearest distances.
 _CHUNK_ROWS = 1024
+# Pair slots per plane in one window step of the sweep (1 MiB in float32). The cost model that
+# picks the sweep and groups patches into windows, in units of the time of one pair slot of the
+# offset sweep (measured on CPU): the fixed cost of a window step and of an offset step (Python
+# and dispatch), and a window slot's cost (fewer passes per slot, but more slots).
+_WINDOW_SLOTS = 1 << 18
+_WINDOW_STEP_COST = 8000
+_WINDOW_SLOT_COST = 0.75
+_OFFSET_STEP_COST = 4600
 
 
 def _denormal_free_d2(dtype):
@@ -176,18 +197,30 @@ def _alpha_l2_dense(alpha_l2_offsets, patch_size):
     The inf removes self-loops both from the k-th nearest selection and from the edges.
     """
     p = patch_size
-    idx = torch.arange(p * p, device=alpha_l2_offsets.device)
-    y, x = idx // p, idx % p
-    table = alpha_l2_offsets[(y[None, :] - y[:, None]) + p - 1, (x[None, :] - x[:, None]) + p - 1]
+    # table[(yi, xi), (yj, xj)] = offsets[yj - yi + p - 1, xj - xi + p - 1]: for each vertex i a
+    # P x P window of the offsets table, read as a strided view (flipped back along i) and copied.
+    offsets = alpha_l2_offsets.contiguous()
+    s0, s1 = offsets.stride()
+    windows = offsets.as_strided((p, p, p, p), (s0, s1, s0, s1))  # [p-1-yi, p-1-xi, yj, xj]
+    table = windows.flip(0, 1).reshape(p * p, p * p)
     table.fill_diagonal_(float("inf"))
     return table
 
 
-def _half_offsets(patch_size, max_chebyshev=None):
+def _half_offsets(patch_size):
     """One (dy, dx) per unordered vertex pair direction, sorted by l^2 = dy^2 + dx^2."""
-    reach = patch_size - 1 if max_chebyshev is None else min(max_chebyshev, patch_size - 1)
+    reach = patch_size - 1
     offsets = [(dy, dx) for dy in range(0, reach + 1) for dx in range(-reach, reach + 1) if dy > 0 or dx > 0]
     return sorted(offsets, key=lambda o: (o[0] ** 2 + o[1] ** 2, o))
+
+
+def _half_offsets_alpha_l2(alpha_l2_offsets, patch_size):
+    """_half_offsets and their alpha * l^2 from the table (a tensor in the same order)."""
+    p = patch_size
+    offsets = _half_offsets(p)
+    index = torch.tensor([(dy + p - 1) * (2 * p - 1) + dx + p - 1 for dy, dx in offsets],
+                         device=alpha_l2_offsets.device)
+    return offsets, alpha_l2_offsets.reshape(-1).index_select(0, index)
 
 
 def _pair_slices(patch_size, dy, dx):
@@ -254,23 +287,85 @@ def _kth_nearest_rows(feats, patch_idx, vertex_idx, alpha_l2_dense, min_degree, 
     -inf instead (their k-th distance cannot exceed the bound), which skips their selection.
     Returns V values.
     """
-    out = [feats.new_empty(0)]
-    for start in range(0, patch_idx.numel(), _CHUNK_ROWS):
-        p = patch_idx[start : start + _CHUNK_ROWS]
-        v = vertex_idx[start : start + _CHUNK_ROWS]
-        rows = feats.index_select(1, p)  # 3 x V x m
+    total = patch_idx.numel()
+    kth = feats.new_full((total,), -float("inf"))
+    m = feats.shape[2]
+    chunk = max(1, min(_CHUNK_ROWS, total))
+    # Buffers reused across chunks: fresh pages for every chunk cost as much as the arithmetic.
+    rows_buf, al2_buf, within_buf = (feats.new_empty(c * chunk * m) for c in (3, 1, 1))
+    for start in range(0, total, chunk):
+        p = patch_idx[start : start + chunk]
+        v = vertex_idx[start : start + chunk]
+        k = p.numel()
+        rows = torch.index_select(feats, 1, p, out=rows_buf[: 3 * k * m].view(3, k, m))  # 3 x V x m
         own = rows.gather(2, v.view(1, -1, 1).expand(3, -1, 1))  # 3 x V x 1
-        d2 = _pair_d2_(rows.sub_(own), alpha_l2_dense.index_select(0, v))  # V x m, inf at the vertex itself
-        kth = d2.new_full((d2.shape[0],), -float("inf"))
+        al2 = torch.index_select(alpha_l2_dense, 0, v, out=al2_buf[: k * m].view(k, m))
+        d2 = _pair_d2_(rows.sub_(own), al2)  # V x m, inf at the vertex itself
         if bound is None:
             todo = slice(None)
         else:
-            within = torch.le(d2, bound.index_select(0, p)[:, None], out=torch.empty_like(d2)).sum(dim=1)
+            within = torch.le(d2, bound.index_select(0, p)[:, None], out=within_buf[: k * m].view(k, m)).sum(dim=1)
             todo = torch.nonzero(within < min_degree).squeeze(1)
         # Partial selection: topk of k values costs far less than a full sort or kthvalue.
-        kth[todo] = d2[todo].topk(min_degree, dim=1, largest=False, sorted=False).values.amax(dim=1)
-        out.append(kth)
-    return torch.cat(out)
+        kth[start : start + k][todo] = d2[todo].topk(min_degree, dim=1, largest=False, sorted=False).values.amax(dim=1)
+    return kth
+
+
+class _PairWindows:
+    """Vertex pairs of a chunk of patches, a row offset dy at a time, as strided windows.
+
+    planes: C x P x P x n (patch last). The columns are padded by ``pad`` on each side with
+    plane 0 = +inf and the other planes 0, so a pair whose partner falls outside the patch has
+    d^2 = inf: never an edge, never within a bound. A step (dy, dx0, width) covers the pairs
+    (a, b = a + (dy, dx)) for dx = dx0 .. dx0 + width - 1 and every a in the first P - dy rows,
+    as C x (P - dy) x width x P x n slots.
+    """
+
+    def __init__(self, planes, pad, widest, slots):
+        c, p, _, n = planes.shape
+        self.p, self.pad, self.n = p, pad, n
+        padded = planes.new_empty(c, p, p + 2 * pad, n)
+        padded[0, :, :pad] = float("inf")
+        padded[0, :, p + pad :] = float("inf")
+        padded[1:, :, :pad] = 0
+        padded[1:, :, p + pad :] = 0
+        padded[:, :, pad : pad + p] = planes
+        self.padded = padded
+        self.buffer = planes.new_empty(c * slots * n)
+        self.widest = widest
+        self.partner = self.sums = None  # allocated by the first accumulate
+
+    def diff(self, dy, dx0, width):
+        """f(a) - f(b) for the step's pairs: C x h x width x P x n, in the reused buffer."""
+        padded = self.padded
+        s = padded.stride()
+        shape = (padded.shape[0], self.p - dy, width, self.p, self.n)
+        a = padded.as_strided(shape, (s[0], s[1], 0, s[2], s[3]), padded.storage_offset() + self.pad * s[2])
+        b = padded.as_strided(shape, (s[0], s[1], s[2], s[2], s[3]),
+                              padded.storage_offset() + dy * s[1] + (self.pad + dx0) * s[2])
+        out = self.buffer[: math.prod(shape)].view(shape)
+        return torch.sub(a, b, out=out)
+
+    def accumulate(self, target, values, dy, dx0, width, partner_sign):
+        """target[a] += sum of the step's values at a; target[b] += partner_sign * the same at b.
+
+        target: P x P x n; values: h x width x P x n. The partners' sums are read through a
+        diagonal view of the zero-padded copy: a gather, not a scatter.
+        """
+        p, pad, n = self.p, self.pad, self.n
+        if self.partner is None:
+            # Per-pair values by (row, dx, column), columns padded with zeros that stay zero.
+            self.partner = values.new_zeros(p, self.widest, p + 2 * pad, n)
+            self.sums = values.new_empty(p * p * n)
+        h = p - dy
+        sums = self.sums[: h * p * n].view(h, p, n)
+        target[:h].add_(torch.sum(values, dim=1, out=sums))
+        self.partner[:h, :width, pad : pad + p].copy_(values)
+        z = self.partner.stride()
+        # b = (r + dy, col): its pairs are a = (r, col - dx0 - j) for j = 0 .. width - 1.
+        gathered = self.partner.as_strided((h, p, width, n), (z[0], z[2], z[1] - z[2], z[3]),
+                                           self.partner.storage_offset() + (pad - dx0) * z[2])
+        target[dy:].add_(torch.sum(gathered, dim=2, out=sums), alpha=partner_sign)
 
 
 def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, min_degree):
@@ -282,22 +377,25 @@ def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, m
     n = feats.shape[-1]
     m = p * p
     d2_max = _denormal_free_d2(feats.dtype)
-    near = [(dy, dx, float(alpha_l2_offsets[dy + p - 1, dx + p - 1])) for dy, dx in _half_offsets(p, _NEAR_RADIUS)]
+    reach = min(_NEAR_RADIUS, p - 1)
+    near = _window_rows([reach] * (reach + 1))  # the (2 reach + 1)^2 neighbourhood, each pair once
+    near_alpha_l2 = [alpha_l2_offsets[dy + p - 1, dx0 + p - 1 : dx0 + p - 1 + width].reshape(width, 1, 1)
+                     for dy, dx0, width in near]
+    slots = max((p - dy) * width * p for dy, _, width in near)
     eps2 = []
     for start in range(0, n, _CHUNK_PATCHES):
         f = feats[..., start : start + _CHUNK_PATCHES]
         nc = f.shape[-1]
+        windows = _PairWindows(f, reach, 2 * reach + 1, slots)
         # d^2 to the spatial neighbours, and a soft degree sum_j exp(-d_ij^2) over them: vertices
         # with a low soft degree are the likely owners of the largest k-th nearest distance.
+        # (Partners outside the patch have d^2 = inf and add exp(-d2_max): a ranking only.)
         planes = []
         soft_degree = f.new_zeros(p, p, nc)
-        for dy, dx, al2 in near:
-            (ra, ca), (rb, cb) = _pair_slices(p, dy, dx)
-            d2 = _pair_d2_(f[:, ra, ca] - f[:, rb, cb], al2)
-            planes.append(d2)
-            weight = d2.clamp(max=d2_max).neg_().exp_()
-            soft_degree[ra, ca].add_(weight)
-            soft_degree[rb, cb].add_(weight)
+        for (dy, dx0, width), al2 in zip(near, near_alpha_l2):
+            d2 = _pair_d2_(windows.diff(dy, dx0, width), al2)
+            planes.append(d2.clone())
+            windows.accumulate(soft_degree, d2.clamp_(max=d2_max).neg_().exp_(), dy, dx0, width, 1)
         # Lower bound of eps^2: the exact k-th distance of the seed vertices.
         seeds = soft_degree.reshape(m, nc).t().topk(min(_SEED_VERTICES, m), dim=1, largest=False).indices  # nc x J
         patch_idx = torch.arange(start, start + nc, device=f.device).repeat_interleave(seeds.shape[1])
@@ -307,12 +405,9 @@ def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, m
         # raise the maximum. Only the others need their dense row. (Float masks: comparisons into
         # bool tensors are several times slower on CPU.)
         count = f.new_zeros(p, p, nc)
-        for (dy, dx, _), d2 in zip(near, planes):
-            (ra, ca), (rb, cb) = _pair_slices(p, dy, dx)
-            inside = torch.le(d2, bound, out=d2)
-            count[ra, ca].add_(inside)
-            count[rb, cb].add_(inside)
-        del planes
+        for (dy, dx0, width), d2 in zip(near, planes):
+            windows.accumulate(count, torch.le(d2, bound, out=d2), dy, dx0, width, 1)
+        del planes, windows
         # Patches whose bound already reaches d2_max need no exact eps^2: the sweep treats every
         # pair beyond d2_max alike whatever eps is (see _laplacian_sweep).
         count[..., bound >= d2_max] = min_degree
@@ -326,18 +421,149 @@ def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, m
     return torch.cat(eps2)
 
 
-def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated, want_grad):
-    """sum_patches s^T L s and (optionally) L s, visiting the vertex pairs offset by offset.
+def _window_extents(edge_limit, alpha_l2_offsets, patch_size):
+    """extent[i, dy] = the largest dx >= 0 with alpha * l^2(dy, dx) <= edge_limit[i] (N x P, int).
+
+    alpha * l^2 <= d^2, so a pair (dy, dx) with |dx| > extent[i, dy] has no edge in patch i.
+    Read from the same table as every d^2, so the bound and the pairs' values agree bit for bit.
+    """
+    p = patch_size
+    half = alpha_l2_offsets[p - 1 :, p - 1 :].contiguous()  # dy, dx >= 0; increasing along dx
+    limits = edge_limit.reshape(1, -1).expand(p, -1).contiguous()
+    return (torch.searchsorted(half, limits, right=True) - 1).t()
+
+
+def _window_rows(extent):
+    """(dy, dx0, width) of one patch group: at row offset dy the pairs dx = dx0 .. dx0 + width - 1
+    (dx >= 1 for dy = 0, so that each unordered pair is visited once)."""
+    rows = []
+    for dy, reach in enumerate(extent):
+        dx0 = 1 if dy == 0 else -reach
+        if reach - dx0 + 1 > 0:
+            rows.append((dy, dx0, reach - dx0 + 1))
+    return rows
+
+
+def _window_groups(extents, patch_size):
+    """Contiguous ranges (start, stop, extent) of the limit-sorted patches swept with one window.
+
+    A group uses its first (widest) patch's window; a window step costs _WINDOW_STEP_COST,
+    and each of its slots _WINDOW_SLOT_COST. The split that minimises the total is found exactly
+    over the runs of equal widest reach (at most patch_size of them). Returns (groups, cost).
+    Speed only: the pairs outside a patch's own window are masked like any non-edge.
+    """
+    p = patch_size
+    n = extents.shape[0]
+    reach = extents[:, 0].tolist()  # the widest reach of a patch is at dy = 0
+    heads = [i for i in range(n) if i == 0 or reach[i] != reach[i - 1]]
+    bounds = heads + [n]
+    head_extents = [extents[i].tolist() for i in heads]
+    slots, steps, chunks = [], [], []
+    for extent in head_extents:
+        rows = _window_rows(extent)
+        slots.append(sum((p - dy) * width * p for dy, _, width in rows))
+        steps.append(len(rows))
+        chunks.append(max(1, _WINDOW_SLOTS // max([(p - dy) * width * p for dy, _, width in rows], default=1)))
+    runs = len(heads)
+    best, split = [0.0] * (runs + 1), [runs] * (runs + 1)
+    for i in range(runs - 1, -1, -1):
+        if steps[i] == 0:  # this run and every later one (smaller limits) has no edge at all
+            continue
+        best[i], split[i] = min(
+            (steps[i] * _WINDOW_STEP_COST * -(-(bounds[j] - bounds[i]) // chunks[i])
+             + (bounds[j] - bounds[i]) * slots[i] * _WINDOW_SLOT_COST + best[j], j)
+            for j in range(i + 1, runs + 1)
+        )
+    groups, i = [], 0
+    while i < runs and steps[i]:
+        groups.append((bounds[i], bounds[split[i]], head_extents[i]))
+        i = split[i]
+    return groups, best[0]
+
+
+def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, want_grad, method=None):
+    """sum_patches s^T L s and (optionally) L s.
 
     planes: 4 x P x P x N = (f_left, f_curr, f_fine, s); edge_limit: N values min(eps^2, d2_max)
-    in descending order, d2_max = the denormal limit; the first ``saturated`` patches have
-    eps^2 >= d2_max. For each pair (a, b = a + (dy, dx)) with d^2 <= limit: w = exp(-d^2),
-    loss += w (s_a - s_b)^2, (L s)_a += w (s_a - s_b), (L s)_b -= w (s_a - s_b).
+    in descending order, d2_max = the denormal limit. For each pair (a, b = a + (dy, dx)) with
+    d^2 <= limit: w = exp(-d^2), loss += w (s_a - s_b)^2, (L s)_a += w (s_a - s_b),
+    (L s)_b -= w (s_a - s_b).
+
+    Two sweeps give the same result (up to the rounding of sums): offset by offset over exact
+    pairs (_offset_sweep), or in windows of every dx of a dy (_window_sweep: far fewer steps,
+    more slots). ``method`` ("offsets" or "windows") forces one; by default the cost model picks.
+    """
+    p = patch_size
+    groups, window_cost = _window_groups(_window_extents(edge_limit, alpha_l2_offsets, p), p)
+    if method is None:
+        method = "offsets" if _offset_cost(edge_limit, alpha_l2_offsets, p) < window_cost else "windows"
+    if method == "offsets":
+        return _offset_sweep(planes, p, alpha_l2_offsets, edge_limit, want_grad)
+    return _window_sweep(planes, p, alpha_l2_offsets, edge_limit, groups, want_grad)
+
+
+def _offset_cost(edge_limit, alpha_l2_offsets, patch_size):
+    """The cost model's figure for _offset_sweep: its steps and exact pair slots."""
+    p = patch_size
+    offsets, al2 = _half_offsets_alpha_l2(alpha_l2_offsets, p)
+    al2 = al2.to(device="cpu", dtype=edge_limit.dtype)
+    pairs = torch.tensor([0] + [(p - dy) * (p - abs(dx)) for dy, dx in offsets]).cumsum(0)
+    live = torch.searchsorted(al2, edge_limit.cpu(), right=True)  # al2 ascending (sorted by l^2)
+    steps = sum(live[start].item() for start in range(0, live.numel(), _CHUNK_PATCHES))
+    return steps * _OFFSET_STEP_COST + pairs[live].sum().item()
+
+
+def _window_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, groups, want_grad):
+    """_laplacian_sweep in row-offset windows: the way for few patches (a training crop).
+
+    One step handles every dx of one dy for a chunk of patches: 4 x (P - dy) x width x P x n
+    pair slots, the pair partners read through a strided window over columns padded with
+    f_left = +inf (d^2 = inf: never an edge). The partners' share of L s is gathered through a
+    second strided view of a zero-padded copy of w (s_a - s_b): a sum, not a scatter.
     """
     p = patch_size
     n = planes.shape[-1]
     d2_max = _denormal_free_d2(planes.dtype)
-    offsets = [(dy, dx, float(alpha_l2_offsets[dy + p - 1, dx + p - 1])) for dy, dx in _half_offsets(p)]
+    total = []
+    laplacian_s = planes.new_zeros(p, p, n) if want_grad else None
+    for start, stop, extent in groups:
+        rows = _window_rows(extent)
+        pad = extent[0]  # the widest reach: every |dx| of the group
+        widest = max(width for _, _, width in rows)
+        per_patch = max((p - dy) * width * p for dy, _, width in rows)
+        chunk = max(1, _WINDOW_SLOTS // per_patch)
+        alpha_l2 = [alpha_l2_offsets[dy + p - 1, dx0 + p - 1 : dx0 + p - 1 + width].reshape(width, 1, 1)
+                    for dy, dx0, width in rows]
+        for c0 in range(start, stop, chunk):
+            c1 = min(stop, c0 + chunk)
+            windows = _PairWindows(planes[..., c0:c1], pad, widest, per_patch)
+            limit = edge_limit[c0:c1]
+            for (dy, dx0, width), al2 in zip(rows, alpha_l2):
+                diff = windows.diff(dy, dx0, width)
+                d2 = _pair_d2_(diff[:3], al2)  # in diff[0]
+                mask = torch.le(d2, limit, out=diff[1])
+                # exp(-d^2) beyond d2_max is a denormal (slow): clamp first; those pairs are
+                # masked anyway (limit <= d2_max).
+                ds = diff[3]
+                w_ds = d2.clamp_(max=d2_max).neg_().exp_().mul_(mask).mul_(ds)
+                total.append(torch.dot(w_ds.view(-1), ds.view(-1)))
+                if want_grad:
+                    windows.accumulate(laplacian_s[..., c0:c1], w_ds, dy, dx0, width, -1)
+    loss = torch.stack(total).double().sum() if total else planes.new_zeros((), dtype=torch.float64)
+    return loss, laplacian_s
+
+
+def _offset_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, want_grad):
+    """_laplacian_sweep one offset (dy, dx) at a time, over the exact pairs of that offset.
+
+    Every step is a long elementwise operation over up to _CHUNK_PATCHES patches: the way for
+    many patches, where the per-step overhead is amortised (see _window_sweep for few).
+    """
+    p = patch_size
+    n = planes.shape[-1]
+    d2_max = _denormal_free_d2(planes.dtype)
+    half, al2 = _half_offsets_alpha_l2(alpha_l2_offsets, p)
+    offsets = [(dy, dx, value) for (dy, dx), value in zip(half, al2.tolist())]
     limits = edge_limit.tolist()
     total = []
     laplacian_s = planes.new_empty(p, p, n) if want_grad else None
@@ -348,7 +574,6 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         chunk_limits = limits[start:stop]
-        chunk_saturated = min(max(saturated - start, 0), stop - start)
         x = planes[..., start:stop].contiguous()
         limit = edge_limit[start:stop]
         g = planes.new_zeros(p, p, stop - start) if want_grad else None
@@ -363,17 +588,11 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, saturated
             diff_out = diff_buf[: 4 * h * w * live].view(4, h, w, live)
             diff = torch.sub(x[:, ra, ca, :live], x[:, rb, cb, :live], out=diff_out)
             d2 = _pair_d2_(diff[:3], al2)  # in diff[0]
-            sat = min(chunk_saturated, live)
-            if sat < live:
-                # Patches with eps^2 below d2_max: a pair is an edge iff d^2 <= eps^2 (ties are
-                # edges). The float mask goes to diff[1], free now.
-                mask = torch.le(d2[..., sat:], limit[sat:live], out=diff[1][..., sat:])
-            # exp(-d^2) beyond d2_max is a denormal (slow, < 1.2e-38): clamp first. In saturated
-            # patches this gives the pairs with d^2 > d2_max a weight of exp(-d2_max) instead of a
-            # smaller one or 0 -- a change below 1.7e-38 per pair.
-            weight = d2.clamp_(max=d2_max).neg_().exp_()
-            if sat < live:
-                weight[..., sat:].mul_(mask)
+            # An edge iff d^2 <= limit = min(eps^2, d2_max) (ties are edges). The float mask goes
+            # to diff[1], free now. exp(-d^2) beyond d2_max is a denormal (slow): clamp first;
+            # those pairs are masked anyway.
+            mask = torch.le(d2, limit[:live], out=diff[1])
+            weight = d2.clamp_(max=d2_max).neg_().exp_().mul_(mask)
             ds = diff[3]
             if want_grad:
                 w_ds = weight.mul_(ds)
@@ -417,11 +636,10 @@ def _graph_laplacian_forward(
     eps2 = _epsilon2(_patch_last(tiles[:3], p), tiles[:3], p, alpha_l2_offsets, alpha_l2_dense, min_degree)
     d2_max = _denormal_free_d2(dtype)
     edge_limit, order = eps2.clamp(max=d2_max).sort(descending=True)
-    saturated = int((edge_limit >= d2_max).sum())
     # Sorting whole rows of the patch-major tiles is a fast gather; the sweep wants patch-last.
     planes = _patch_last(tiles.index_select(1, order), p)
     del tiles
-    loss, laplacian_s = _laplacian_sweep(planes, p, alpha_l2_offsets, edge_limit, saturated, want_grad)
+    loss, laplacian_s = _laplacian_sweep(planes, p, alpha_l2_offsets, edge_limit, want_grad)
     loss = (loss / n).to(dtype)
     if not want_grad:
         return loss, None

@@ -68,9 +68,18 @@ CONFIGS = [
 ]
 
 
+@pytest.fixture(params=["offsets", "windows"])
+def sweep(request, monkeypatch):
+    """Each test below runs with either sweep of the fast path (the cost model picks otherwise)."""
+    cost = 0.0 if request.param == "offsets" else math.inf
+    monkeypatch.setattr(graph_laplacian_module, "_offset_cost", lambda *args: cost)
+    return request.param
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("batch, height, width, patch_size, min_degree, gray, extra", CONFIGS)
-def test_forward_and_backward_match_reference(batch, height, width, patch_size, min_degree, gray, extra, dtype):
+def test_forward_and_backward_match_reference(batch, height, width, patch_size, min_degree, gray, extra, dtype,
+                                              sweep):
     pred, left, curr, fine = _scene(batch, height, width, dtype, gray=gray, seed=batch + height)
     params = dict(patch_size=patch_size, min_degree=min_degree, **extra)
     loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
@@ -83,7 +92,7 @@ def test_forward_and_backward_match_reference(batch, height, width, patch_size, 
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_saturated_patches_match_reference(dtype):
+def test_saturated_patches_match_reference(dtype, sweep):
     # Uniform noise: every eps^2 exceeds the denormal limit, so the fast path takes its
     # "saturated" branch (weights beyond d2_max clamped) while the reference keeps denormals.
     g = torch.Generator().manual_seed(3)
@@ -97,15 +106,22 @@ def test_saturated_patches_match_reference(dtype):
     torch.testing.assert_close(grad, ref_grad, rtol=RTOL[dtype], atol=RTOL[dtype] * ref_grad.abs().max().item())
 
 
-@pytest.mark.parametrize("near_radius, seeds", [(2, 2), (1, 1)])
-def test_chunking_and_dense_fallback_match_reference(monkeypatch, near_radius, seeds):
+@pytest.mark.parametrize("near_radius, seeds, window_slots, step_cost", [
+    (2, 2, 1, 20000),  # one patch per window step
+    (1, 1, 1 << 18, 0),  # a group per reach: the most groups
+    (3, 4, 1 << 18, 10 ** 12),  # one group: every patch swept with the widest window
+])
+def test_chunking_and_dense_fallback_match_reference(monkeypatch, near_radius, seeds, window_slots, step_cost,
+                                                     sweep):
     # Tiny chunks exercise the chunk boundaries; min_degree above the certified neighbours of
     # the near neighbourhood forces every vertex through the dense-row fallback. The speed knobs
-    # (near radius, seed vertices) must not change the result.
+    # (near radius, seed vertices, window size, grouping cost) must not change the result.
     monkeypatch.setattr(graph_laplacian_module, "_CHUNK_PATCHES", 3)
     monkeypatch.setattr(graph_laplacian_module, "_CHUNK_ROWS", 7)
     monkeypatch.setattr(graph_laplacian_module, "_NEAR_RADIUS", near_radius)
     monkeypatch.setattr(graph_laplacian_module, "_SEED_VERTICES", seeds)
+    monkeypatch.setattr(graph_laplacian_module, "_WINDOW_SLOTS", window_slots)
+    monkeypatch.setattr(graph_laplacian_module, "_WINDOW_STEP_COST", step_cost)
     pred, left, curr, fine = _scene(2, 26, 31, torch.float64, seed=11)
     for params in (
         dict(patch_size=6, min_degree=4),
@@ -166,7 +182,7 @@ def test_exemplars_use_bgr_luma_and_weights():
     assert gray.item() == pytest.approx(30.0)
 
 
-def test_gradcheck_float64():
+def test_gradcheck_float64(sweep):
     pred, left, curr, fine = _scene(1, 9, 8, torch.float64, seed=5)
     pred = pred.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(
@@ -260,7 +276,7 @@ def test_map_smaller_than_a_patch_gives_zero_loss_and_gradient(height, width):
     assert graph_laplacian_reference(pred, left, curr, fine).item() == 0.0
 
 
-def test_pixels_outside_the_tiling_get_no_loss_and_no_gradient():
+def test_pixels_outside_the_tiling_get_no_loss_and_no_gradient(sweep):
     pred, left, curr, fine = _scene(1, 13, 17, torch.float64, seed=4)  # 5 x 5 tiles: 2 x 3 of them
     loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=5)
     assert not grad[..., 10:, :].any() and not grad[..., :, 15:].any()
@@ -271,7 +287,7 @@ def test_pixels_outside_the_tiling_get_no_loss_and_no_gradient():
 
 
 @pytest.mark.parametrize("alpha", [0.2, 0.0])
-def test_constant_patches_are_finite_and_match_reference(alpha):
+def test_constant_patches_are_finite_and_match_reference(alpha, sweep):
     # All exemplars constant: d^2 = alpha * l^2, many ties at eps (alpha = 0: every d is 0, so
     # eps = 0 and the graph is complete with unit weights).
     g = torch.Generator().manual_seed(9)
@@ -326,3 +342,23 @@ def test_bad_shapes_raise_with_the_shapes(shapes, match, named):
 def test_bad_parameters_raise(params, match):
     with pytest.raises(ValueError, match=match):
         GraphLaplacianLayer(**params)
+
+
+def test_window_groups_cover_every_patch_with_edges_once(monkeypatch):
+    # Limits sorted descending; the last patches' limits are below alpha (no pair can be an edge).
+    p, alpha = 6, 0.5
+    offsets = graph_laplacian_module._alpha_l2_offsets(p, alpha, torch.float64, "cpu")
+    limits = torch.tensor([30.0, 30.0, 9.0, 4.0, 4.0, 1.0, 0.6, 0.4, 0.1], dtype=torch.float64)
+    extents = graph_laplacian_module._window_extents(limits, offsets, p)
+    # extent at dy = 0: the largest dx with alpha dx^2 <= limit (capped at P - 1).
+    assert extents[:, 0].tolist() == [5, 5, 4, 2, 2, 1, 1, 0, 0]
+    assert extents[2].tolist() == [4, 4, 3, 3, 1, -1]  # dy^2 + dx^2 <= 18
+    for step_cost, expected_groups in ((0, 4), (10 ** 12, 1)):
+        monkeypatch.setattr(graph_laplacian_module, "_WINDOW_STEP_COST", step_cost)
+        groups, _ = graph_laplacian_module._window_groups(extents, p)
+        assert [(start, stop) for start, stop, _ in groups][0][0] == 0
+        assert groups[-1][1] == 7  # the two patches without any possible edge are skipped
+        assert all(a[1] == b[0] for a, b in zip(groups, groups[1:]))  # contiguous, no overlap
+        assert len(groups) == expected_groups
+        # each group is swept with its first (widest) patch's window
+        assert all(extent == extents[start].tolist() for start, _, extent in groups)
