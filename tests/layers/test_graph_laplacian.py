@@ -362,3 +362,19 @@ def test_window_groups_cover_every_patch_with_edges_once(monkeypatch):
         assert len(groups) == expected_groups
         # each group is swept with its first (widest) patch's window
         assert all(extent == extents[start].tolist() for start, _, extent in groups)
+
+
+@pytest.mark.parametrize("patches, limit, expected", [
+    (288, 6.0, "windows"),  # a CPU training crop: per-step overhead dominates
+    (6144, 87.0, "offsets"),  # the paper's batch, every patch saturated: slots dominate
+])
+def test_cost_model_picks_the_sweep_for_the_workload(monkeypatch, patches, limit, expected):
+    picked = []
+    for name in ("offsets", "windows"):
+        monkeypatch.setattr(graph_laplacian_module, f"_{name[:-1]}_sweep",
+                            lambda *args, name=name: picked.append(name))
+    p = 20
+    offsets = graph_laplacian_module._alpha_l2_offsets(p, 0.2, torch.float32, "cpu")
+    planes = torch.zeros(4, p, p, patches)
+    graph_laplacian_module._laplacian_sweep(planes, p, offsets, torch.full((patches,), limit), True)
+    assert picked == [expected]
