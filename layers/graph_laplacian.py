@@ -71,6 +71,7 @@ How the fast path stays exact and fast (dense, a 6 x 640 x 640 batch is 6144 gra
 * L s is accumulated in the same sweep and saved for the backward (the graphs are the costly
   part; they are built once).
 """
+import functools
 import math
 
 import torch
@@ -207,11 +208,13 @@ def _alpha_l2_dense(alpha_l2_offsets, patch_size):
     return table
 
 
+@functools.lru_cache(maxsize=None)
 def _half_offsets(patch_size):
-    """One (dy, dx) per unordered vertex pair direction, sorted by l^2 = dy^2 + dx^2."""
+    """One (dy, dx) per unordered vertex pair direction, sorted by l^2 = dy^2 + dx^2 (a tuple:
+    cached, read by the cost model on every call)."""
     reach = patch_size - 1
     offsets = [(dy, dx) for dy in range(0, reach + 1) for dx in range(-reach, reach + 1) if dy > 0 or dx > 0]
-    return sorted(offsets, key=lambda o: (o[0] ** 2 + o[1] ** 2, o))
+    return tuple(sorted(offsets, key=lambda o: (o[0] ** 2 + o[1] ** 2, o)))
 
 
 def _half_offsets_alpha_l2(alpha_l2_offsets, patch_size):
@@ -379,9 +382,8 @@ def _epsilon2(feats, feats_rows, patch_size, alpha_l2_offsets, alpha_l2_dense, m
     d2_max = _denormal_free_d2(feats.dtype)
     reach = min(_NEAR_RADIUS, p - 1)
     near = _window_rows([reach] * (reach + 1))  # the (2 reach + 1)^2 neighbourhood, each pair once
-    near_alpha_l2 = [alpha_l2_offsets[dy + p - 1, dx0 + p - 1 : dx0 + p - 1 + width].reshape(width, 1, 1)
-                     for dy, dx0, width in near]
-    slots = max((p - dy) * width * p for dy, _, width in near)
+    near_alpha_l2 = _rows_alpha_l2(near, alpha_l2_offsets, p)
+    slots = _step_slots(near, p)
     eps2 = []
     for start in range(0, n, _CHUNK_PATCHES):
         f = feats[..., start : start + _CHUNK_PATCHES]
@@ -444,6 +446,23 @@ def _window_rows(extent):
     return rows
 
 
+def _step_slots(rows, patch_size):
+    """Pair slots per patch of the largest step of ``rows``: sizes the step buffer."""
+    return max(((patch_size - dy) * width * patch_size for dy, _, width in rows), default=0)
+
+
+def _patches_per_chunk(rows, patch_size):
+    """Patches per chunk of a window group, so that a step fills about _WINDOW_SLOTS slots."""
+    return max(1, _WINDOW_SLOTS // max(1, _step_slots(rows, patch_size)))
+
+
+def _rows_alpha_l2(rows, alpha_l2_offsets, patch_size):
+    """alpha * l^2 of each step's dx run, shaped width x 1 x 1 to broadcast over its slots."""
+    p = patch_size
+    return [alpha_l2_offsets[dy + p - 1, dx0 + p - 1 : dx0 + p - 1 + width].reshape(width, 1, 1)
+            for dy, dx0, width in rows]
+
+
 def _window_groups(extents, patch_size):
     """Contiguous ranges (start, stop, extent) of the limit-sorted patches swept with one window.
 
@@ -463,7 +482,7 @@ def _window_groups(extents, patch_size):
         rows = _window_rows(extent)
         slots.append(sum((p - dy) * width * p for dy, _, width in rows))
         steps.append(len(rows))
-        chunks.append(max(1, _WINDOW_SLOTS // max([(p - dy) * width * p for dy, _, width in rows], default=1)))
+        chunks.append(_patches_per_chunk(rows, p))
     runs = len(heads)
     best, split = [0.0] * (runs + 1), [runs] * (runs + 1)
     for i in range(runs - 1, -1, -1):
@@ -481,7 +500,7 @@ def _window_groups(extents, patch_size):
     return groups, best[0]
 
 
-def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, want_grad, method=None):
+def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, want_grad):
     """sum_patches s^T L s and (optionally) L s.
 
     planes: 4 x P x P x N = (f_left, f_curr, f_fine, s); edge_limit: N values min(eps^2, d2_max)
@@ -491,13 +510,11 @@ def _laplacian_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, want_grad
 
     Two sweeps give the same result (up to the rounding of sums): offset by offset over exact
     pairs (_offset_sweep), or in windows of every dx of a dy (_window_sweep: far fewer steps,
-    more slots). ``method`` ("offsets" or "windows") forces one; by default the cost model picks.
+    more slots). The cost model picks the cheaper for this call's limits.
     """
     p = patch_size
     groups, window_cost = _window_groups(_window_extents(edge_limit, alpha_l2_offsets, p), p)
-    if method is None:
-        method = "offsets" if _offset_cost(edge_limit, alpha_l2_offsets, p) < window_cost else "windows"
-    if method == "offsets":
+    if _offset_cost(edge_limit, alpha_l2_offsets, p) < window_cost:
         return _offset_sweep(planes, p, alpha_l2_offsets, edge_limit, want_grad)
     return _window_sweep(planes, p, alpha_l2_offsets, edge_limit, groups, want_grad)
 
@@ -530,13 +547,11 @@ def _window_sweep(planes, patch_size, alpha_l2_offsets, edge_limit, groups, want
         rows = _window_rows(extent)
         pad = extent[0]  # the widest reach: every |dx| of the group
         widest = max(width for _, _, width in rows)
-        per_patch = max((p - dy) * width * p for dy, _, width in rows)
-        chunk = max(1, _WINDOW_SLOTS // per_patch)
-        alpha_l2 = [alpha_l2_offsets[dy + p - 1, dx0 + p - 1 : dx0 + p - 1 + width].reshape(width, 1, 1)
-                    for dy, dx0, width in rows]
+        chunk = _patches_per_chunk(rows, p)
+        alpha_l2 = _rows_alpha_l2(rows, alpha_l2_offsets, p)
         for c0 in range(start, stop, chunk):
             c1 = min(stop, c0 + chunk)
-            windows = _PairWindows(planes[..., c0:c1], pad, widest, per_patch)
+            windows = _PairWindows(planes[..., c0:c1], pad, widest, _step_slots(rows, p))
             limit = edge_limit[c0:c1]
             for (dy, dx0, width), al2 in zip(rows, alpha_l2):
                 diff = windows.diff(dy, dx0, width)

@@ -93,8 +93,8 @@ def test_forward_and_backward_match_reference(batch, height, width, patch_size, 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_saturated_patches_match_reference(dtype, sweep):
-    # Uniform noise: every eps^2 exceeds the denormal limit, so the fast path takes its
-    # "saturated" branch (weights beyond d2_max clamped) while the reference keeps denormals.
+    # Uniform noise: every eps^2 exceeds the denormal limit, so the fast path needs no exact eps^2
+    # and gives the pairs beyond d2_max weight 0, while the reference keeps their denormals.
     g = torch.Generator().manual_seed(3)
     pred, curr, fine = (torch.rand(2, 1, 20, 25, generator=g, dtype=dtype) * 80 for _ in range(3))
     left = torch.rand(2, 3, 20, 25, generator=g, dtype=dtype) * 255
@@ -356,7 +356,7 @@ def test_window_groups_cover_every_patch_with_edges_once(monkeypatch):
     for step_cost, expected_groups in ((0, 4), (10 ** 12, 1)):
         monkeypatch.setattr(graph_laplacian_module, "_WINDOW_STEP_COST", step_cost)
         groups, _ = graph_laplacian_module._window_groups(extents, p)
-        assert [(start, stop) for start, stop, _ in groups][0][0] == 0
+        assert groups[0][0] == 0
         assert groups[-1][1] == 7  # the two patches without any possible edge are skipped
         assert all(a[1] == b[0] for a, b in zip(groups, groups[1:]))  # contiguous, no overlap
         assert len(groups) == expected_groups
