@@ -17,6 +17,7 @@ setup(
         "h5py>=3.8",
         "tqdm>=4.60",
         "matplotlib>=3.6",
+        "numba>=0.59",
     ],
     extras_require={"test": ["pytest>=7"]},
 )

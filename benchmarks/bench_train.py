@@ -3,15 +3,17 @@
 (`dispnetc-80`) at the same batch, half of it target pairs (issue target: ratio <= 1.5).
 
 The only extra work of a target pair over a synthetic pair is the zoomed forward (eq. 1,
-no gradient) and the graph Laplacian term. The two modes alternate iteration by iteration (a
-shared machine's changes of speed hit both alike); medians of several iterations in one run,
-and the spread of the per-iteration ratios.
+no gradient) and the graph Laplacian term. `zole-s` (the zoomed forward without the graph) runs
+too: its ratio is the floor that no graph implementation can go below. The modes alternate
+iteration by iteration (a shared machine's changes of speed hit all alike); medians of several
+iterations in one run, and the spread of the per-iteration ratios.
 
     python benchmarks/bench_train.py [--checkpoint CKPT] [--crop 256] [--batch 4] [--iterations 10]
 
 The model is the shipped checkpoint by default: the graph's cost depends on the disparities
 it is built from (the epsilon of each patch), so a random network would measure another case.
-Also printed: the two extra parts alone on the target half of the batch.
+Also printed: the two extra parts alone on the target half of the batch, the graph term both
+with the layer's compiled CPU loops (numba, its default on CPU) and with its torch sweeps.
 """
 import argparse
 import statistics
@@ -19,6 +21,7 @@ import time
 
 import torch
 
+import layers.graph_laplacian as graph_laplacian_module
 from layers import graph_laplacian_loss
 from zole.checkpoint import load_checkpoint
 from zole.inference import predict_tensor
@@ -61,13 +64,13 @@ def main():
 
     optimizer = torch.optim.Adam(model.parameters(), lr=0)
     steps = {}
-    for mode in ("dispnetc-80", "zole"):
+    for mode in ("dispnetc-80", "zole-s", "zole"):
         run = ZoleRun()
         run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, mode=mode, crop=size, batch_size=args.batch))
         data = synthetic if mode == "dispnetc-80" else Alternating(target, synthetic)
         stream = BatchStream(data, args.batch, 0, shuffle=False)
         steps[mode] = make_step(run, model, model, stream, Distributed())
-    # The two modes alternate iteration by iteration, so that a change in the machine's speed
+    # The modes alternate iteration by iteration, so that a change in the machine's speed
     # (a shared host) affects both alike; each ratio below comes from one such run.
     times = {mode: [] for mode in steps}
     for it in range(args.iterations + 1):
@@ -80,33 +83,41 @@ def main():
             if it:  # the first is warm-up
                 times[mode].append(time.perf_counter() - began)
     rows = {mode: statistics.median(seconds) for mode, seconds in times.items()}
-    ratios = [z / d for z, d in zip(times["zole"], times["dispnetc-80"])]
+    ratios = {mode: [z / d for z, d in zip(times[mode], times["dispnetc-80"])] for mode in ("zole-s", "zole")}
     # the extra parts alone, on the target half of a batch
     batch = BatchStream(Alternating(target, synthetic), args.batch, 0, shuffle=False).batch(0)
     is_target = ~batch["is_synthetic"]
     left, right = batch["left"][is_target], batch["right"][is_target]
-    zoom_times, graph_times = [], []
+    # The graph term with the layer's CPU loops (numba) and with its torch sweeps, alternating.
+    paths = [True, False] if graph_laplacian_module._CPU_KERNELS else [False]
+    zoom_times, graph_times = [], {path: [] for path in paths}
     for it in range(args.iterations + 1):
         began = time.perf_counter()
         fine = predict_tensor(model, left, right, zoom=1.5)
         middle = time.perf_counter()
         current = predict_tensor(model, left, right).requires_grad_(True)
-        began_graph = time.perf_counter()
-        graph_laplacian_loss(current, left, current.detach(), fine).backward()
-        ended = time.perf_counter()
         if it:
             zoom_times.append(middle - began)
-            graph_times.append(ended - began_graph)
+        for path in paths:
+            graph_laplacian_module._CPU_KERNELS = path
+            began_graph = time.perf_counter()
+            graph_laplacian_loss(current, left, current.detach(), fine).backward()
+            if it:
+                graph_times[path].append(time.perf_counter() - began_graph)
+    graph_laplacian_module._CPU_KERNELS = paths[0]
     print(f"DispNetC width {model.width}, batch {args.batch} of {args.crop}x{args.crop} "
           f"(zole: half target pairs), median of {args.iterations} iterations, {torch.get_num_threads()} threads")
     print(f"{'mode':<14}{'s/iteration':>12}")
     for mode, seconds in rows.items():
         print(f"{mode:<14}{seconds:>12.3f}")
     print(f"{'  zoom forward':<14}{statistics.median(zoom_times):>12.3f}")
-    print(f"{'  graph f+b':<14}{statistics.median(graph_times):>12.3f}")
-    print(f"ratio zole / dispnetc-80: {rows['zole'] / rows['dispnetc-80']:.2f} (target <= 1.5); "
-          f"per iteration pair: median {statistics.median(ratios):.2f}, "
-          f"range {min(ratios):.2f} .. {max(ratios):.2f}")
+    for path, seconds in graph_times.items():
+        name = "CPU loops" if path else "torch sweeps"
+        print(f"{'  graph f+b':<14}{statistics.median(seconds):>12.3f}  ({name})")
+    for mode, note in (("zole-s", "the zoomed forward alone: the floor"), ("zole", "target <= 1.5")):
+        print(f"ratio {mode} / dispnetc-80: {rows[mode] / rows['dispnetc-80']:.2f} ({note}); "
+              f"per iteration: median {statistics.median(ratios[mode]):.2f}, "
+              f"range {min(ratios[mode]):.2f} .. {max(ratios[mode]):.2f}")
 
 
 if __name__ == "__main__":

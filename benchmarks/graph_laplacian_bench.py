@@ -1,6 +1,7 @@
 """GraphLaplacianLayer cost against a DispNetC-encoder yardstick at Zoom and Learn's training batch.
 
     .venv/bin/python benchmarks/graph_laplacian_bench.py [--repeats 5] [--threads 1] [--quick] [--device cpu]
+        [--torch-sweeps]
 
 Target (the layer's specification): graph building + forward + backward for a 6 x 1 x 640 x 640
 batch (6144 graphs of 400 vertices) <= 10 % of the yardstick's forward + backward on the same
@@ -41,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from _timing import median_time
+import layers.graph_laplacian as graph_laplacian_module
 from layers.graph_laplacian import graph_laplacian_loss, graph_laplacian_reference
 from zole.config import ZoleConfig
 from zole.models.dispnet import LEAKY_SLOPE, DispNetC
@@ -170,13 +172,14 @@ def _rss_kib(field):
     raise RuntimeError(f"/proc/self/status has no {field}")
 
 
-def _measure_memory_child(path, case, threads):
+def _measure_memory_child(path, case, threads, cpu_kernels):
     """Run in a fresh process: growth of the resident set (MB) during one forward + backward.
 
     The high-water mark is reset first (Linux clear_refs 5), so the peaks of importing torch and
     loading the inputs do not hide the run's own.
     """
     torch.set_num_threads(threads)
+    graph_laplacian_module._CPU_KERNELS = cpu_kernels
     inputs = torch.load(path, weights_only=True)
     model = EncoderYardstick() if case == "yardstick" else None
     with open("/proc/self/clear_refs", "w") as clear_refs:
@@ -205,7 +208,7 @@ def _peak_extra_mb(case, inputs, device):
         path = os.path.join(folder, "inputs.pt")
         torch.save(tuple(t.cpu() for t in inputs), path)
         command = [sys.executable, os.path.abspath(__file__), "--memory-child", path, case,
-                   str(torch.get_num_threads())]
+                   str(torch.get_num_threads()), str(int(graph_laplacian_module._CPU_KERNELS))]
         result = subprocess.run(command, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"memory measurement of {case} failed:\n{result.stderr}")
@@ -295,16 +298,22 @@ def main():
     parser.add_argument("--quick", action="store_true", help="quarter-size smoke run, not figures to report")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
-    parser.add_argument("--memory-child", nargs=3, metavar=("PATH", "CASE", "THREADS"), help=argparse.SUPPRESS)
+    parser.add_argument("--torch-sweeps", action="store_true",
+                        help="time the layer's torch sweeps instead of its compiled CPU loops (numba)")
+    parser.add_argument("--memory-child", nargs=4, metavar=("PATH", "CASE", "THREADS", "CPU_KERNELS"),
+                        help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_child:
-        path, case, threads = args.memory_child
-        _measure_memory_child(path, case, int(threads))
+        path, case, threads, cpu_kernels = args.memory_child
+        _measure_memory_child(path, case, int(threads), bool(int(cpu_kernels)))
         return
     if args.repeats < 1 or args.threads < 1:
         parser.error(f"--repeats and --threads must be >= 1, got {args.repeats} and {args.threads}")
     torch.set_num_threads(args.threads)
-    print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
+    if args.torch_sweeps:
+        graph_laplacian_module._CPU_KERNELS = False
+    path = "CPU loops (numba)" if graph_laplacian_module._CPU_KERNELS and args.device == "cpu" else "torch sweeps"
+    print(f"device {args.device}, graph layer: {path}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
           f"load average {os.getloadavg()[0]:.1f}{' (quick sizes)' if args.quick else ''}\n")
     rows = bench_graph_laplacian(args.repeats, args.quick, args.device, memory=not args.no_memory)
     header = (f"{'case':<36} {'shape':<20} {'runs':>4} {'fwd ms':>10} {'fwd+bwd ms':>11} {'peak extra MB':>14} "

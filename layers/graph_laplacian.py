@@ -36,6 +36,10 @@ tested against.
 How the fast path stays exact and fast (dense, a 6 x 640 x 640 batch is 6144 graphs of
 400 x 400; see benchmarks/graph_laplacian_bench.py for the measured cost):
 
+* On CPU, with numba installed, compiled loops (``_graph_laplacian_cpu``) build the graphs
+  and L s in a few passes over each pair, with the exact eps^2, the edge rule and the d^2 bits
+  described below. The torch sweeps that follow are the path on every other device (and on CPU
+  without numba); tests run all of them against the reference.
 * Layout: patches are the innermost dimension (4 x P x P x N); no m x m matrix is ever stored,
   and each unordered pair is visited once. Two sweeps visit the pairs, chosen per call by a
   cost model (the result is the same up to the rounding of sums):
@@ -77,6 +81,8 @@ import math
 import torch
 from torch import nn
 
+from . import _graph_laplacian_cpu
+
 # ITU-R BT.601 luma weights in BGR order (OpenCV channel order, as the images are read).
 LUMA_BGR = (0.114, 0.587, 0.299)
 
@@ -99,6 +105,9 @@ _WINDOW_SLOTS = 1 << 18
 _WINDOW_STEP_COST = 8000
 _WINDOW_SLOT_COST = 0.75
 _OFFSET_STEP_COST = 4600
+# On CPU, the compiled loops of _graph_laplacian_cpu (numba) when numba is installed; the torch
+# sweeps below otherwise, and on every other device.
+_CPU_KERNELS = _graph_laplacian_cpu.available()
 
 
 def _denormal_free_d2(dtype):
@@ -647,6 +656,14 @@ def _graph_laplacian_forward(
     f_left, f_curr, f_fine = exemplars(left, curr, fine, w_left, w_curr, w_fine, dtype)
     tiles = _to_patches(torch.cat([f_left, f_curr, f_fine, pred.detach().to(dtype)], dim=1), p)  # 4 x N x m
     alpha_l2_offsets = _alpha_l2_offsets(p, alpha, dtype, pred.device)
+    if _CPU_KERNELS and pred.device.type == "cpu":
+        per_patch, laplacian_s = _graph_laplacian_cpu.sweep(
+            tiles, p, alpha_l2_offsets, min_degree, _denormal_free_d2(dtype), want_grad, torch.get_num_threads()
+        )
+        loss = torch.tensor(float(per_patch.sum()) / n, dtype=dtype)
+        if not want_grad:
+            return loss, None
+        return loss, _from_patches(torch.from_numpy(laplacian_s).mul_(2.0 / n), pred.shape, p)
     alpha_l2_dense = _alpha_l2_dense(alpha_l2_offsets, p)
     eps2 = _epsilon2(_patch_last(tiles[:3], p), tiles[:3], p, alpha_l2_offsets, alpha_l2_dense, min_degree)
     d2_max = _denormal_free_d2(dtype)

@@ -53,6 +53,10 @@ def resample(x: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
     if tuple(x.shape[-2:]) == size:
         return x
     shrinking = size[0] < x.shape[-2] or size[1] < x.shape[-1]
+    if not shrinking and x.device.type == "cpu" and x.shape[1] > 1:
+        # PyTorch's channels-last bilinear kernel gives the same values 1.6x faster for BGR
+        # images (measured: 2 x 3 x 256^2 -> 384^2), and DispNetC runs channels-last on CPU.
+        x = x.contiguous(memory_format=torch.channels_last)
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=shrinking)
 
 

@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+import layers._graph_laplacian_cpu as graph_laplacian_cpu
 import layers.graph_laplacian as graph_laplacian_module
 from layers.graph_laplacian import (
     GraphLaplacianLayer,
@@ -68,11 +69,18 @@ CONFIGS = [
 ]
 
 
-@pytest.fixture(params=["offsets", "windows"])
+@pytest.fixture(params=["offsets", "windows", "cpu kernels"])
 def sweep(request, monkeypatch):
-    """Each test below runs with either sweep of the fast path (the cost model picks otherwise)."""
-    cost = 0.0 if request.param == "offsets" else math.inf
-    monkeypatch.setattr(graph_laplacian_module, "_offset_cost", lambda *args: cost)
+    """Each test below runs with each implementation of the fast path: either torch sweep (the
+    cost model picks otherwise) and the compiled CPU loops (numba; the default on CPU)."""
+    if request.param == "cpu kernels":
+        if not graph_laplacian_cpu.available():
+            pytest.skip("numba is not installed")
+        monkeypatch.setattr(graph_laplacian_module, "_CPU_KERNELS", True)
+    else:
+        monkeypatch.setattr(graph_laplacian_module, "_CPU_KERNELS", False)
+        cost = 0.0 if request.param == "offsets" else math.inf
+        monkeypatch.setattr(graph_laplacian_module, "_offset_cost", lambda *args: cost)
     return request.param
 
 
@@ -378,3 +386,44 @@ def test_cost_model_picks_the_sweep_for_the_workload(monkeypatch, patches, limit
     planes = torch.zeros(4, p, p, patches)
     graph_laplacian_module._laplacian_sweep(planes, p, offsets, torch.full((patches,), limit), True)
     assert picked == [expected]
+
+
+needs_numba = pytest.mark.skipif(not graph_laplacian_cpu.available(), reason="numba is not installed")
+
+
+@needs_numba
+@pytest.mark.parametrize("chunk_slots, threads", [
+    (1, 1),  # one patch per chunk, the buffer sized by the largest patch
+    (700, 2),  # chunks of a few patches, two threads
+    (1 << 18, 5),  # more threads than the patches of a small batch allow
+])
+def test_cpu_kernel_chunks_and_threads_match_reference(monkeypatch, chunk_slots, threads):
+    monkeypatch.setattr(graph_laplacian_module, "_CPU_KERNELS", True)
+    monkeypatch.setattr(graph_laplacian_cpu, "_CHUNK_SLOTS", chunk_slots)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    pred, left, curr, fine = _scene(2, 26, 31, torch.float64, seed=5)
+    for params in (dict(patch_size=6), dict(patch_size=4, min_degree=15)):  # the latter: complete graphs
+        loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
+        ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, **params)
+        assert ref_loss > 1.0
+        torch.testing.assert_close(loss, ref_loss, rtol=1e-10, atol=0)
+        torch.testing.assert_close(grad, ref_grad, rtol=1e-10, atol=1e-10 * ref_grad.abs().max().item())
+
+
+@needs_numba
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("levels", [4, 1000])
+def test_cpu_kernel_limits_equal_the_exact_eps2_bit_for_bit(dtype, levels):
+    # Exemplars on a coarse grid make many pairs tie at eps^2: the edge set depends on every bit.
+    g = torch.Generator().manual_seed(7)
+    p, alpha, min_degree = 8, 0.2, 4
+    tiles = (torch.randint(0, levels, (3, 40, p * p), generator=g).to(dtype) * (9.0 / levels))
+    offsets = graph_laplacian_module._alpha_l2_offsets(p, alpha, dtype, "cpu")
+    dense = graph_laplacian_module._alpha_l2_dense(offsets, p)
+    d2_max = graph_laplacian_module._denormal_free_d2(dtype)
+    exact = graph_laplacian_module._epsilon2(graph_laplacian_module._patch_last(tiles, p), tiles, p, offsets,
+                                             dense, min_degree).clamp(max=d2_max)
+    tables = graph_laplacian_cpu.typed_tables(p, offsets, min_degree, tiles.numpy().dtype)
+    limits = graph_laplacian_cpu.limits(tiles.numpy(), p, tables, min_degree, d2_max)
+    assert torch.equal(torch.from_numpy(limits), exact)
+    assert exact.min() > 0 and exact.unique().numel() > 1  # non-trivial limits
