@@ -168,10 +168,11 @@ def _pair_d2(f, limit, first, last, offset, al2, span, column, column_of, d2):
 
 
 @_njit(fastmath={"reassoc"})  # sums may be reordered (vectorised); no d^2 is computed here
-def _accumulate(s, w, limit, first, last, offset, al2, span, loss, laplacian_s):
-    """loss[n] = sum w (s_a - s_b)^2, (L s)_a += w (s_a - s_b), (L s)_b -= w (s_a - s_b) over the
-    slots of _pair_d2 (same order), w = exp(-d^2). The partners' share goes in a loop of its own:
-    a + offset may be another slot's a, which would stop the vectorising of a fused loop."""
+def _accumulate(s, w, limit, first, last, offset, al2, span, loss, laplacian_s, want_grad):
+    """loss[n] = sum w (s_a - s_b)^2 and, with want_grad, (L s)_a += w (s_a - s_b), (L s)_b -=
+    w (s_a - s_b), over the slots of _pair_d2 (same order), w = exp(-d^2). The partners' share
+    goes in a loop of its own: a + offset may be another slot's a, which would stop the
+    vectorising of a fused loop."""
     pos = np.uint64(0)
     w_ds = np.empty(s.shape[1], s.dtype)
     for n in range(first, last):
@@ -187,10 +188,11 @@ def _accumulate(s, w, limit, first, last, offset, al2, span, loss, laplacian_s):
                 ds = sn[i] - sn[i + off]
                 w_ds[i] = run[i] * ds
                 total += w_ds[i] * ds
-            for i in range(span[o]):
-                g[i] += w_ds[i]
-            for i in range(span[o]):
-                g[i + off] -= w_ds[i]
+            if want_grad:
+                for i in range(span[o]):
+                    g[i] += w_ds[i]
+                for i in range(span[o]):
+                    g[i + off] -= w_ds[i]
             pos += span[o]
         loss[n] = total
 
@@ -246,7 +248,7 @@ def limits(f, patch_size, tables, min_degree, d2_max):
 
 
 
-def _pairs(f, s, limit, before, first, last, tables, loss, laplacian_s):
+def _pairs(f, s, limit, before, first, last, tables, loss, laplacian_s, want_grad):
     """Steps 2 - 4 for patches first .. last - 1; before[i]: the candidate slots of the patches
     ahead of patch i (a cumulative sum from patch 0)."""
     offset, half_al2, span, column, column_of = tables[3:8]
@@ -259,7 +261,7 @@ def _pairs(f, s, limit, before, first, last, tables, loss, laplacian_s):
         stop = min(last, max(start + 1, fit))
         used = _pair_d2(f, limit, start, stop, offset, half_al2, span, column, column_of, d2)
         w = np.exp(d2[:used], out=d2[:used])
-        _accumulate(s, w, limit, start, stop, offset, half_al2, span, loss, laplacian_s)
+        _accumulate(s, w, limit, start, stop, offset, half_al2, span, loss, laplacian_s, want_grad)
         start = stop
 
 
@@ -300,7 +302,7 @@ def sweep(tiles, patch_size, alpha_l2_offsets, min_degree, d2_max, want_grad, th
     half_al2, slots = tables[4], tables[-1]
     before = np.concatenate([[0], np.cumsum(slots[np.searchsorted(half_al2, limit, side="right")])])
     loss = np.zeros(n, np.float64)
-    laplacian_s = np.zeros((n, s.shape[1]), f.dtype)
-    _in_threads(_pairs, [(f, s, limit, before, a, b, tables, loss, laplacian_s)
+    laplacian_s = np.zeros((n, s.shape[1]) if want_grad else (n, 0), f.dtype)
+    _in_threads(_pairs, [(f, s, limit, before, a, b, tables, loss, laplacian_s, want_grad)
                          for a, b in _split(before, parts)])
     return loss, (laplacian_s if want_grad else None)

@@ -427,3 +427,14 @@ def test_cpu_kernel_limits_equal_the_exact_eps2_bit_for_bit(dtype, levels):
     limits = graph_laplacian_cpu.limits(tiles.numpy(), p, tables, min_degree, d2_max)
     assert torch.equal(torch.from_numpy(limits), exact)
     assert exact.min() > 0 and exact.unique().numel() > 1  # non-trivial limits
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_loss_without_gradient_equals_the_loss_with_it(dtype, sweep):
+    # Under torch.no_grad() the fast path skips accumulating L s; the loss must not change.
+    pred, left, curr, fine = _scene(2, 26, 31, dtype, seed=2)
+    loss, _ = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=6)
+    with torch.no_grad():
+        plain = graph_laplacian_loss(pred, left, curr, fine, patch_size=6)
+    assert loss > 1.0
+    torch.testing.assert_close(plain, loss, rtol=RTOL[dtype], atol=0)
