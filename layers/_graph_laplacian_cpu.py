@@ -23,6 +23,7 @@ bounded for any batch; the patches are split over ``torch.get_num_threads()`` Py
 (the loops release the GIL). Without numba, ``available()`` is False and the layer uses its
 torch sweeps, as on every device other than the CPU.
 """
+from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor
 import functools
 
@@ -35,6 +36,9 @@ except ImportError:  # the torch sweeps are used instead
 
 # Candidate pair slots per chunk: the d^2 / w buffer (1 MiB in float32) stays in cache.
 _CHUNK_SLOTS = 1 << 18
+
+# The loops' offset tables (see _tables).
+Tables = namedtuple("Tables", "dy dx al2 offset half_al2 span column column_of near slots")
 
 
 def available():
@@ -51,8 +55,7 @@ def _njit(function=None, **options):
 
 
 @_njit
-def _patch_limit(fl, fc, ff, p, near, dy, dx, al2, offset, half_al2, span, column, column_of, d2_max, best, row,
-                 nearest):
+def _patch_limit(fl, fc, ff, p, tables, d2_max, best, row, nearest):
     """min(eps^2, d2_max) of one patch: the largest d^2 from a vertex to its min_degree-th
     nearest other vertex (buffers: best min_degree x P^2, row P^2, nearest min_degree).
 
@@ -63,11 +66,12 @@ def _patch_limit(fl, fc, ff, p, near, dy, dx, al2, offset, half_al2, span, colum
     stops when no later one can enter its nearest, or as soon as it has min_degree within the
     maximum so far (then it cannot raise it).
     """
+    dy, dx, al2, span = tables.dy, tables.dx, tables.al2, tables.span
     m = p * p
     k = best.shape[0]
     best[:, :] = np.inf
-    for o in range(near):
-        off, keep, a = offset[o], column[column_of[o]], half_al2[o]
+    for o in range(tables.near):
+        off, keep, a = tables.offset[o], tables.column[tables.column_of[o]], tables.half_al2[o]
         for i in range(span[o]):
             j = i + off
             ql, qc, qf = fl[i] - fl[j], fc[i] - fc[j], ff[i] - ff[j]
@@ -85,7 +89,7 @@ def _patch_limit(fl, fc, ff, p, near, dy, dx, al2, offset, half_al2, span, colum
             for i in range(span[o]):
                 lowest[i] = min(lowest[i], row[i])
     # the full offsets (both directions) of the first ``near`` pair offsets come first in dy, dx
-    after = 2 * near
+    after = 2 * tables.near
     bound = al2[after] if after < al2.shape[0] else np.inf
     row[0] = -np.inf
     patch_max = row[0]  # in the work dtype, as every d^2 it is compared with
@@ -129,17 +133,15 @@ def _patch_limit(fl, fc, ff, p, near, dy, dx, al2, offset, half_al2, span, colum
 @_njit
 def _limits(f, p, first, last, tables, min_degree, d2_max, out):
     """out[n] = min(eps^2, d2_max) of patches first .. last - 1 (f: 3 x N x P^2)."""
-    dy, dx, al2, offset, half_al2, span, column, column_of, near = tables
     best = np.empty((min_degree, p * p), f.dtype)
     row = np.empty(p * p, f.dtype)
     nearest = np.empty(min_degree, f.dtype)
     for n in range(first, last):
-        out[n] = _patch_limit(f[0, n], f[1, n], f[2, n], p, near, dy, dx, al2, offset, half_al2, span,
-                              column, column_of, d2_max, best, row, nearest)
+        out[n] = _patch_limit(f[0, n], f[1, n], f[2, n], p, tables, d2_max, best, row, nearest)
 
 
 @_njit
-def _pair_d2(f, limit, first, last, offset, al2, span, column, column_of, d2):
+def _pair_d2(f, limit, first, last, tables, d2):
     """-d^2 of the candidate pairs of patches first .. last - 1, -inf where a pair is no edge
     (exp(-inf) = 0 then masks it); returns the number of slots written.
 
@@ -148,6 +150,8 @@ def _pair_d2(f, limit, first, last, offset, al2, span, column, column_of, d2):
     row per dx: the table stays in cache). Flat, branch-free loops the compiler vectorises;
     indices are unsigned, so numba skips its negative-index wrap-around.
     """
+    offset, al2, span = tables.offset, tables.half_al2, tables.span
+    column, column_of = tables.column, tables.column_of
     pos = np.uint64(0)
     for n in range(first, last):
         fl, fc, ff = f[0, n], f[1, n], f[2, n]
@@ -168,11 +172,12 @@ def _pair_d2(f, limit, first, last, offset, al2, span, column, column_of, d2):
 
 
 @_njit(fastmath={"reassoc"})  # sums may be reordered (vectorised); no d^2 is computed here
-def _accumulate(s, w, limit, first, last, offset, al2, span, loss, laplacian_s, want_grad):
+def _accumulate(s, w, limit, first, last, tables, loss, laplacian_s, want_grad):
     """loss[n] = sum w (s_a - s_b)^2 and, with want_grad, (L s)_a += w (s_a - s_b), (L s)_b -=
     w (s_a - s_b), over the slots of _pair_d2 (same order), w = exp(-d^2). The partners' share
     goes in a loop of its own: a + offset may be another slot's a, which would stop the
     vectorising of a fused loop."""
+    offset, al2, span = tables.offset, tables.half_al2, tables.span
     pos = np.uint64(0)
     w_ds = np.empty(s.shape[1], s.dtype)
     for n in range(first, last):
@@ -198,60 +203,54 @@ def _accumulate(s, w, limit, first, last, offset, al2, span, loss, laplacian_s, 
 
 
 @functools.lru_cache(maxsize=None)
-def _tables(patch_size, alpha_l2, min_degree):
-    """The loops' offset tables, with alpha l^2 read from the layer's table (given as a tuple of
-    rows, so that it can be a cache key; the values round-trip exactly):
+def _tables(patch_size, pair_offsets, alpha_l2, min_degree):
+    """The loops' offset tables (``Tables``), with alpha l^2 read from the layer's table (given as
+    a tuple of rows, so that it can be a cache key; the values round-trip exactly):
 
-    dy, dx, al2: every offset (both directions), sorted by l^2, for the k-th nearest search;
-    offset, half_al2, span, column, column_of: one direction per vertex pair, in the same order
-    (see _pair_d2); near: how many of those the vectorised first pass of _patch_limit takes, all
-    offsets up to an l^2 with at least 3 min_degree neighbours (l^2 <= 4, 12, for min_degree 4);
-    slots: the candidate slots of the first o pair offsets.
+    offset, half_al2, span, column, column_of: the layer's ``pair_offsets`` (one (dy, dx) per
+    vertex pair, sorted by l^2) as flat offsets, see _pair_d2; dy, dx, al2: the same offsets in
+    both directions, in the same order, for the k-th nearest search; near: how many pair offsets
+    the vectorised first pass of _patch_limit takes, all offsets up to an l^2 with at least
+    3 min_degree neighbours (l^2 <= 4, 12, for min_degree 4); slots: the candidate slots of the
+    first o pair offsets.
     """
     p = patch_size
     table = np.array(alpha_l2)
-    reach = range(-(p - 1), p)
-    every = sorted(((dy, dx) for dy in reach for dx in reach if dy or dx),
+    every = sorted([o for a, b in pair_offsets for o in ((a, b), (-a, -b))],
                    key=lambda o: (o[0] ** 2 + o[1] ** 2, o))
     dy = np.array([o[0] for o in every], np.int64)
     dx = np.array([o[1] for o in every], np.int64)
-    half = [(a, b) for a, b in every if a > 0 or (a == 0 and b > 0)]
-    hy = np.array([o[0] for o in half], np.int64)
-    hx = np.array([o[1] for o in half], np.int64)
+    hy = np.array([o[0] for o in pair_offsets], np.int64)
+    hx = np.array([o[1] for o in pair_offsets], np.int64)
     offset = (hy * p + hx).astype(np.uint64)
     span = np.minimum((p - hy) * p, p * p - offset.astype(np.int64)).astype(np.uint64)
     x = np.arange(p * p) % p
     shift = np.arange(-(p - 1), p)
     column = ((x[None, :] + shift[:, None] >= 0) & (x[None, :] + shift[:, None] < p)).astype(np.uint8)
-    column_of = hx + p - 1
     l2 = hy ** 2 + hx ** 2
-    cut = l2[min(len(half), -(-3 * min_degree // 2)) - 1]  # 2 near >= 3 min_degree full offsets
-    near = int(np.searchsorted(l2, cut, side="right"))
-    slots = np.concatenate([[0], np.cumsum(span.astype(np.int64))])
-    return (dy, dx, table[dy + p - 1, dx + p - 1], offset, table[hy + p - 1, hx + p - 1], span, column,
-            column_of, near, slots)
+    cut = l2[min(len(pair_offsets), -(-3 * min_degree // 2)) - 1]  # 2 near >= 3 min_degree offsets
+    return Tables(dy=dy, dx=dx, al2=table[dy + p - 1, dx + p - 1], offset=offset,
+                  half_al2=table[hy + p - 1, hx + p - 1], span=span, column=column, column_of=hx + p - 1,
+                  near=int(np.searchsorted(l2, cut, side="right")),
+                  slots=np.concatenate([[0], np.cumsum(span.astype(np.int64))]))
 
 
-def typed_tables(patch_size, alpha_l2_offsets, min_degree, dtype):
+def typed_tables(patch_size, pair_offsets, alpha_l2_offsets, min_degree, dtype):
     """_tables with alpha l^2 in the work dtype (``alpha_l2_offsets``: the layer's table)."""
-    dy, dx, al2, offset, half_al2, span, column, column_of, near, slots = _tables(
-        patch_size, tuple(map(tuple, alpha_l2_offsets.cpu().tolist())), min_degree)
-    return dy, dx, al2.astype(dtype), offset, half_al2.astype(dtype), span, column, column_of, near, slots
+    tables = _tables(patch_size, pair_offsets, tuple(map(tuple, alpha_l2_offsets.cpu().tolist())), min_degree)
+    return tables._replace(al2=tables.al2.astype(dtype), half_al2=tables.half_al2.astype(dtype))
 
 
 def limits(f, patch_size, tables, min_degree, d2_max):
     """min(eps^2, d2_max) of every patch (f: 3 x N x P^2 exemplars, numpy)."""
     out = np.empty(f.shape[1], f.dtype)
-    _limits(f, patch_size, 0, f.shape[1], tables[:-1], min_degree, f.dtype.type(d2_max), out)
+    _limits(f, patch_size, 0, f.shape[1], tables, min_degree, f.dtype.type(d2_max), out)
     return out
-
-
 
 
 def _pairs(f, s, limit, before, first, last, tables, loss, laplacian_s, want_grad):
     """Steps 2 - 4 for patches first .. last - 1; before[i]: the candidate slots of the patches
     ahead of patch i (a cumulative sum from patch 0)."""
-    offset, half_al2, span, column, column_of = tables[3:8]
     need = before[first + 1 : last + 1] - before[first:last]
     d2 = np.empty(max(_CHUNK_SLOTS, int(need.max(initial=0))), f.dtype)
     start = first
@@ -259,9 +258,9 @@ def _pairs(f, s, limit, before, first, last, tables, loss, laplacian_s, want_gra
         # the longest run of patches from ``start`` whose candidate slots fit the buffer
         fit = int(np.searchsorted(before, before[start] + d2.shape[0], side="right")) - 1
         stop = min(last, max(start + 1, fit))
-        used = _pair_d2(f, limit, start, stop, offset, half_al2, span, column, column_of, d2)
+        used = _pair_d2(f, limit, start, stop, tables, d2)
         w = np.exp(d2[:used], out=d2[:used])
-        _accumulate(s, w, limit, start, stop, offset, half_al2, span, loss, laplacian_s, want_grad)
+        _accumulate(s, w, limit, start, stop, tables, loss, laplacian_s, want_grad)
         start = stop
 
 
@@ -283,24 +282,25 @@ def _split(weights, parts):
     return list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
 
 
-def sweep(tiles, patch_size, alpha_l2_offsets, min_degree, d2_max, want_grad, threads):
+def sweep(tiles, patch_size, pair_offsets, alpha_l2_offsets, min_degree, d2_max, want_grad, threads):
     """Per-patch loss s^T L s (N float64) and L s (N x m, None unless want_grad).
 
-    tiles: 4 x N x m CPU tensor (f_left, f_curr, f_fine, s) in the work dtype. The limits are
+    tiles: 4 x N x m CPU tensor (f_left, f_curr, f_fine, s) in the work dtype; pair_offsets: the
+    layer's one (dy, dx) per vertex pair, sorted by l^2 (its _half_offsets). The limits are
     split over the threads by patches, the pairs by their candidate slots (balanced work).
     """
     arrays = tiles.detach().contiguous().numpy()
     f, s = arrays[:3], arrays[3]
     n = s.shape[0]
     p = patch_size
-    tables = typed_tables(p, alpha_l2_offsets, min_degree, f.dtype)
+    tables = typed_tables(p, pair_offsets, alpha_l2_offsets, min_degree, f.dtype)
     d2_max = f.dtype.type(d2_max)
     parts = max(1, min(threads, n))
     limit = np.empty(n, f.dtype)
-    _in_threads(_limits, [(f, p, a, b, tables[:-1], min_degree, d2_max, limit)
+    _in_threads(_limits, [(f, p, a, b, tables, min_degree, d2_max, limit)
                           for a, b in _split(np.arange(n + 1), parts)])
-    half_al2, slots = tables[4], tables[-1]
-    before = np.concatenate([[0], np.cumsum(slots[np.searchsorted(half_al2, limit, side="right")])])
+    live = np.searchsorted(tables.half_al2, limit, side="right")  # pair offsets with alpha l^2 <= limit
+    before = np.concatenate([[0], np.cumsum(tables.slots[live])])
     loss = np.zeros(n, np.float64)
     laplacian_s = np.zeros((n, s.shape[1]) if want_grad else (n, 0), f.dtype)
     _in_threads(_pairs, [(f, s, limit, before, a, b, tables, loss, laplacian_s, want_grad)

@@ -658,7 +658,8 @@ def _graph_laplacian_forward(
     alpha_l2_offsets = _alpha_l2_offsets(p, alpha, dtype, pred.device)
     if _CPU_KERNELS and pred.device.type == "cpu":
         per_patch, laplacian_s = _graph_laplacian_cpu.sweep(
-            tiles, p, alpha_l2_offsets, min_degree, _denormal_free_d2(dtype), want_grad, torch.get_num_threads()
+            tiles, p, _half_offsets(p), alpha_l2_offsets, min_degree, _denormal_free_d2(dtype), want_grad,
+            torch.get_num_threads(),
         )
         loss = torch.tensor(float(per_patch.sum()) / n, dtype=dtype)
         if not want_grad:

@@ -423,7 +423,8 @@ def test_cpu_kernel_limits_equal_the_exact_eps2_bit_for_bit(dtype, levels):
     d2_max = graph_laplacian_module._denormal_free_d2(dtype)
     exact = graph_laplacian_module._epsilon2(graph_laplacian_module._patch_last(tiles, p), tiles, p, offsets,
                                              dense, min_degree).clamp(max=d2_max)
-    tables = graph_laplacian_cpu.typed_tables(p, offsets, min_degree, tiles.numpy().dtype)
+    tables = graph_laplacian_cpu.typed_tables(p, graph_laplacian_module._half_offsets(p), offsets, min_degree,
+                                              tiles.numpy().dtype)
     limits = graph_laplacian_cpu.limits(tiles.numpy(), p, tables, min_degree, d2_max)
     assert torch.equal(torch.from_numpy(limits), exact)
     assert exact.min() > 0 and exact.unique().numel() > 1  # non-trivial limits
