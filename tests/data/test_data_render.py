@@ -60,3 +60,37 @@ def test_uncovered_pixels_and_impossible_slope_are_refused():
                     with_colour=False)
     with pytest.raises(ValueError, match=r"\|b\| < 1"):
         plane_layer(1.0, 1.0, 0.0, 0, 0, 0, 0)
+
+
+@pytest.mark.parametrize("curvature", [(0.02, 0.0, 0.01), (-0.015, 0.01, 0.02), (0.0, 0.0, -0.03)])
+def test_curved_patch_right_view_is_exact(curvature):
+    """A curved patch (quadratic disparity): each right pixel shows the surface point x_left
+    with x_left - d(x_left, y) = xr, checked through the forward relation."""
+    height, width, radius = 24, 48, 10.0
+    size = 2 * int(radius) + 3
+    centre = (size - 1) / 2
+    mask = np.ones((size, size), np.float32)
+    patch = object_layer(24.0, 12.0, radius, 0.0, 6.0, (0.1, -0.05), mask,
+                         texture=ramp_texture(size + 20, size + 20), curvature=curvature)
+    patch.texture_origin = (-10, -10)
+    background = plane_layer(0.5, 0.0, 0.0, 0.0, 0.0, -4, -4,
+                             texture=np.full((40, 100, 3), -50.0, np.float32))
+    pair = render_stereo([background, patch], height, width)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float64)
+    kxx, kxy, kyy = curvature
+    u, v = xs - 24.0, ys - 12.0
+    on_patch = pair.left[:, :, 2] > 0
+    expected = 6.0 + 0.1 * u - 0.05 * v + 0.5 * (kxx * u * u + 2 * kxy * u * v + kyy * v * v)
+    np.testing.assert_allclose(pair.disp[on_patch], expected[on_patch], atol=1e-4)
+    seen = pair.right[:, :, 2] > 0
+    # raster column p = x_left - cx + centre (angle 0), texture from raster column -10
+    x_left = pair.right[:, :, 0] - 10 + 24.0 - centre
+    forward = x_left - patch.disparity(x_left, ys)
+    np.testing.assert_allclose(forward[seen], xs[seen], atol=0.03)
+    assert seen.sum() > 150 and not np.allclose(curvature, 0)
+
+
+def test_folding_curved_patch_is_refused():
+    mask = np.ones((23, 23), np.float32)
+    with pytest.raises(ValueError, match="folds"):
+        object_layer(4, 4, 10.0, 0.0, 1.0, (0.5, 0), mask, curvature=(0.06, 0.0, 0.0))

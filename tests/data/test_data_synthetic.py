@@ -100,3 +100,48 @@ def test_bad_arguments():
         SyntheticStereo(2, H, W)[2]
     with pytest.raises(ValueError, match="no scene"):
         SyntheticStereo(2, H, W, max_disparity_filter=0.01, max_attempts=3)[0]
+
+
+def test_default_domain_is_spread_over_a_quarter_of_the_width():
+    """FlyingThings3D-like spread at the default size: no 8-px band holds most pixels, the
+    background is not pinned near zero and large disparities occur."""
+    from zole.data.statistics import disparity_histogram
+    dataset = SyntheticStereo(6, 160, 160, split="test")
+    assert dataset.max_disparity == 40.0  # a quarter of the width
+    maps = [dataset.render(i, with_occlusion=False) for i in range(6)]
+    histogram = disparity_histogram((m.disp for m in maps), np.arange(0, 41, 4))
+    assert histogram.share.max() < 0.4, histogram.share
+    assert histogram.share[5:].sum() > 0.2, histogram.share  # >= half the range: a fifth
+    backgrounds = [float(np.median(m.disp)) for m in maps]
+    assert max(backgrounds) > 8.0
+
+
+def test_scenes_have_thin_small_and_curved_objects():
+    dataset = SyntheticStereo(4, 320, 320, split="test")
+    layers = [layer for i in range(4) for layer in dataset.scene(i)[1][1:]]
+    assert len(layers) >= 4 * 25
+    assert sum(layer.curved for layer in layers) >= 10
+    assert sum(layer.radius < 0.05 * 320 for layer in layers) >= 10
+    # thin structures: masks whose filled share of the raster is tiny
+    assert sum(float((layer.mask >= 0.5).mean()) < 0.05 for layer in layers) >= 5
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_warping_the_right_view_by_the_ground_truth_gives_the_left(index):
+    """At the default 320 x 320: pixels visible in both views (NaN-occluded off, edges of
+    surfaces eroded away, since a bilinear tap there mixes two surfaces) match closely."""
+    import cv2
+    sample = SyntheticStereo(3, 320, 320, split="test", nan_occluded=True)[index]
+    disp = sample["disp"]
+    height, width = disp.shape
+    xs = np.arange(width, dtype=np.float32)[None] - np.nan_to_num(disp)
+    ys = np.broadcast_to(np.arange(height, dtype=np.float32)[:, None], (height, width))
+    warped = cv2.remap(sample["right"].astype(np.float32), xs.astype(np.float32),
+                       np.ascontiguousarray(ys), cv2.INTER_LINEAR)
+    visible = cv2.erode(np.isfinite(disp).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    error = np.abs(warped - sample["left"].astype(np.float32)).mean(axis=2)[visible]
+    assert visible.mean() > 0.5
+    assert np.median(error) < 1.5 and np.percentile(error, 95) < 8.0
+    shifted = cv2.remap(sample["right"].astype(np.float32), (xs + 2).astype(np.float32),
+                        np.ascontiguousarray(ys), cv2.INTER_LINEAR)
+    assert np.median(np.abs(shifted - sample["left"]).mean(axis=2)[visible]) > 3 * np.median(error)

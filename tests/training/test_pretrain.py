@@ -43,7 +43,7 @@ def test_pretrain_tool_records_its_recipe(tmp_path):
                               "--crop", "64", "128", "--batch-size", "2", "--threads", "1",
                               "--device", "cpu", "--out", str(tmp_path)])
     run = resolve_run(args)
-    assert run.recipe.lr_steps == (4_000, 5_000, 5_600) and run.recipe.iterations == 2
+    assert run.recipe.lr_steps == (8_000, 11_000, 13_500, 15_000) and run.recipe.iterations == 2
     result = pretrain(run, argv=["tools/pretrain.py", "--preset", "cpu"], progress=False)
     assert result.iteration == 2
     saved = read_checkpoint(tmp_path / "best.pt")

@@ -2,8 +2,10 @@
 
 A scene is a list of :class:`PlanarLayer`. Layer k carries
 
-* a disparity plane in LEFT-image coordinates, d_k(x, y) = a + b (x - cx) + c (y - cy)
-  (a slanted surface: disparity is affine across it);
+* a disparity surface in LEFT-image coordinates,
+  d_k(x, y) = a + b u + c v + (kxx u^2 + 2 kxy u v + kyy v^2) / 2 with u = x - cx, v = y - cy
+  (a slanted plane when the curvature (kxx, kxy, kyy) is zero, else a curved patch: a dome,
+  bowl, saddle or cylinder);
 * object coordinates: raster (p, q) = to_raster @ (x, y, 1) for the left-image point (x, y);
   its texture and its mask are rasters in these coordinates, sampled bilinearly, so colour
   and outline are continuous functions of the surface point;
@@ -12,12 +14,15 @@ A scene is a list of :class:`PlanarLayer`. Layer k carries
 
 Rectified geometry (pixel centres at integer x, y): the surface point seen at left pixel x is
 seen in the right view at x_right = x - d(x, y), same row. The right view is rendered by
-inverting that relation exactly for each plane,
+inverting that relation for each surface: for a plane exactly,
 
     x_left = (x_right + a - b cx + c (y - cy)) / (1 - b),   d = x_left - x_right,
 
-and sampling the layer's rasters at x_left: no nearest-pixel shift, exact at any sub-pixel
-disparity. In each view the nearest surface wins: larger disparity = nearer (z-buffer).
+and for a curved patch by Newton's method on x_left - d(x_left, y) = x_right from that planar
+solution (converged to float32 rounding: the surface never folds, |dd/dx| < 1 on its
+footprint); then the layer's rasters are sampled at x_left: no nearest-pixel shift, exact at
+any sub-pixel disparity. In each view the nearest surface wins: larger disparity = nearer
+(z-buffer).
 """
 from dataclasses import dataclass
 from typing import Optional
@@ -26,6 +31,7 @@ import cv2
 import numpy as np
 
 _OCCLUSION_TOLERANCE = 1e-3  # px; float32 rounding where two planes meet
+_NEWTON_STEPS = 6  # curved patches: |dd/dx| <= 0.6 converges to float32 rounding in 4
 
 
 @dataclass
@@ -41,6 +47,7 @@ class PlanarLayer:
     mask: Optional[np.ndarray] = None     # float32 raster in 0..1, inside where >= 0.5
     texture: Optional[np.ndarray] = None  # float32 raster H x W x 3, BGR
     texture_origin: tuple = (0, 0)        # raster (p, q) of the texture's first pixel
+    curvature: tuple = (0.0, 0.0, 0.0)    # (kxx, kxy, kyy), px of disparity per px^2
 
     def __post_init__(self):
         if not abs(self.b) < 1.0:
@@ -48,19 +55,52 @@ class PlanarLayer:
                              f"surface folds over itself in the right view)")
         if (self.radius is None) != (self.mask is None):
             raise ValueError("a layer has both a footprint radius and a mask, or neither")
+        self.curvature = tuple(float(k) for k in self.curvature)
+        if self.curved:
+            if self.radius is None:
+                raise ValueError("only a bounded layer (with a footprint radius) may be curved")
+            kxx, kxy, _ = self.curvature
+            if not abs(self.b) + self.radius * float(np.hypot(kxx, kxy)) < 1.0:
+                raise ValueError(f"curved layer folds in the right view: |b| + radius |(kxx, kxy)| "
+                                 f"must be < 1 (b={self.b}, curvature={self.curvature}, "
+                                 f"radius={self.radius})")
+
+    @property
+    def curved(self) -> bool:
+        return any(k != 0.0 for k in self.curvature)
 
     def disparity(self, x, y):
-        return self.a + self.b * (x - self.cx) + self.c * (y - self.cy)
+        u, v = x - self.cx, y - self.cy
+        d = self.a + self.b * u + self.c * v
+        if self.curved:
+            kxx, kxy, kyy = self.curvature
+            d = d + 0.5 * (kxx * u * u + 2.0 * kxy * u * v + kyy * v * v)
+        return d
 
     def left_x(self, x_right, y):
         """Left-image x of the surface point seen at (x_right, y) in the right view."""
-        return (x_right + (self.a - self.b * self.cx) + self.c * (y - self.cy)) / (1.0 - self.b)
+        x_left = (x_right + (self.a - self.b * self.cx) + self.c * (y - self.cy)) / (1.0 - self.b)
+        if self.curved:
+            kxx, kxy, _ = self.curvature
+            for _ in range(_NEWTON_STEPS):
+                residual = x_left - self.disparity(x_left, y) - x_right
+                slope = 1.0 - self.b - kxx * (x_left - self.cx) - kxy * (y - self.cy)
+                # beyond the footprint the patch may fold: the iterate is kept within twice
+                # the radius (such samples fall outside the mask and are never drawn)
+                x_left = np.clip(x_left - residual / np.maximum(slope, 0.05),
+                                 self.cx - 2 * self.radius, self.cx + 2 * self.radius)
+        return x_left
 
     def disparity_range(self):
-        """(min, max) of d over the footprint disc (the plane's extremes on a disc)."""
+        """(min, max) of d over the footprint disc: the plane's extremes on a disc, widened by
+        the largest |quadratic term| there for a curved patch (a bound, not the exact range)."""
         if self.radius is None:
             raise ValueError("an unbounded layer has no finite disparity range")
         spread = self.radius * float(np.hypot(self.b, self.c))
+        if self.curved:
+            kxx, kxy, kyy = self.curvature
+            largest_eigenvalue = 0.5 * (abs(kxx + kyy) + np.hypot(kxx - kyy, 2 * kxy))
+            spread += 0.5 * float(largest_eigenvalue) * self.radius ** 2
         return self.a - spread, self.a + spread
 
     def raster_coords(self, x, y):
@@ -85,9 +125,11 @@ class PlanarLayer:
                          borderMode=cv2.BORDER_REFLECT_101)
 
 
-def object_layer(cx, cy, radius, angle, disparity, slope, mask, texture=None) -> PlanarLayer:
+def object_layer(cx, cy, radius, angle, disparity, slope, mask, texture=None,
+                 curvature=(0.0, 0.0, 0.0)) -> PlanarLayer:
     """A bounded object: ``mask`` (square raster, shape inside ``radius`` of its centre) is
-    rotated by ``angle`` and centred at (cx, cy); d = disparity + slope . (x - cx, y - cy)."""
+    rotated by ``angle`` and centred at (cx, cy); d = disparity + slope . (x - cx, y - cy)
+    + the quadratic form of ``curvature`` (kxx, kxy, kyy) / 2."""
     size = mask.shape[0]
     if mask.shape != (size, size):
         raise ValueError(f"object mask must be square, got shape {mask.shape}")
@@ -96,7 +138,8 @@ def object_layer(cx, cy, radius, angle, disparity, slope, mask, texture=None) ->
     # p = cos (x - cx) + sin (y - cy) + centre ; q = -sin (x - cx) + cos (y - cy) + centre
     to_raster = np.array([[cos, sin, centre - cos * cx - sin * cy],
                           [-sin, cos, centre + sin * cx - cos * cy]])
-    return PlanarLayer(disparity, slope[0], slope[1], cx, cy, to_raster, radius, mask, texture)
+    return PlanarLayer(disparity, slope[0], slope[1], cx, cy, to_raster, radius, mask, texture,
+                       curvature=curvature)
 
 
 def plane_layer(a, b, c, cx, cy, x_origin, y_origin, texture=None) -> PlanarLayer:

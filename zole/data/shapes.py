@@ -80,3 +80,44 @@ def rounded_rect_mask(rng: np.random.Generator, size: int, radius: float) -> np.
     inside = np.minimum(np.maximum(qx, qy), 0)
     signed_distance = outside + inside - corner
     return np.clip(0.5 - signed_distance, 0.0, 1.0).astype(np.float32)
+
+
+def _segment_distance(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from the points (px, py) to the segment a-b."""
+    ab = b - a
+    t = ((px - a[0]) * ab[0] + (py - a[1]) * ab[1]) / max(float(ab @ ab), 1e-9)
+    t = np.clip(t, 0.0, 1.0)
+    return np.hypot(px - (a[0] + t * ab[0]), py - (a[1] + t * ab[1]))
+
+
+def thin_mask(rng: np.random.Generator, size: int, radius: float, thickness: float,
+              bends: int = 0) -> np.ndarray:
+    """A thin structure across the raster: a polyline of ``bends + 1`` segments (a pole, rod,
+    cable or branch) of width ``thickness`` px whose ends lie near the circle of ``radius``.
+
+    The mask is clip(thickness / 2 - distance + 0.5, 0, 1), an anti-aliased stroke whose 0.5
+    level set is exactly the stroke's outline, as the other masks here.
+    """
+    _, centre = _canvas(size, radius)
+    if not 0.5 <= thickness < radius:
+        raise ValueError(f"thin structure thickness {thickness} must be in [0.5, radius)")
+    reach = radius - thickness / 2 - 1.0
+    angle = rng.uniform(0, np.pi)
+    ends = np.array([[np.cos(angle), np.sin(angle)], [-np.cos(angle), -np.sin(angle)]])
+    ends *= reach * rng.uniform(0.6, 1.0, (2, 1))
+    points = [ends[0]]
+    for k in range(1, bends + 1):
+        # interior vertices pushed sideways: a bent wire or a branching twig
+        along = ends[0] + (ends[1] - ends[0]) * k / (bends + 1)
+        normal = np.array([-np.sin(angle), np.cos(angle)])
+        points.append(along + normal * rng.uniform(-0.35, 0.35) * reach)
+    points.append(ends[1])
+    points = np.array(points)
+    norms = np.maximum(np.linalg.norm(points, axis=1, keepdims=True) / reach, 1.0)
+    points = points / norms + centre  # every vertex inside the circle: the stroke stays inside
+    grid = np.arange(size, dtype=np.float32)
+    px, py = grid[None, :], grid[:, None]
+    distance = np.full((size, size), np.inf, dtype=np.float32)
+    for a, b in zip(points[:-1], points[1:]):
+        distance = np.minimum(distance, _segment_distance(px, py, a, b))
+    return np.clip(thickness / 2 - distance + 0.5, 0.0, 1.0).astype(np.float32)

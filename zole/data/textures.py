@@ -6,9 +6,10 @@ bilinearly at continuous object coordinates, so a surface point gets the same co
 left and the right view, at any sub-pixel disparity. Two families, one per domain, so that the target domain really differs from the
 source domain:
 
-* :func:`synthetic_texture` (FlyingThings3D stand-in): saturated colours, multi-scale value
-  noise, stripes, checkers, gradients, strong shading, and always some fine detail so that
-  matching is learnable.
+* :func:`synthetic_texture` (FlyingThings3D stand-in): a rich bank at many scales and
+  contrasts: 1/f natural-image statistics, multi-scale value noise, stripes, checkers and
+  periodic lattices, gradients, fine grain and smooth low-texture surfaces; saturated colours
+  and strong shading.
 * :func:`phone_texture` (smartphone stand-in): muted colours, wood grain, marble, bricks or
   tiles, polka dots, woven fabric and smooth low-contrast colour fields (hard to match, as
   walls and skin are), fine grain and soft shading.
@@ -115,34 +116,108 @@ def _vivid(rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(0, 255, 3)
 
 
+def pink_noise(rng: np.random.Generator, height: int, width: int, exponent: float,
+               channels: int = 1) -> np.ndarray:
+    """Gaussian noise with a 1/f^exponent amplitude spectrum, H x W x channels, stretched to
+    about 0..1 (1st..99th percentile). Natural images have amplitude spectra close to 1/f
+    (exponent ~1, power 1/f^2; Field 1987); 0.6..1.4 spans grainy to smooth scenes."""
+    fy = np.fft.fftfreq(height)[:, None]
+    fx = np.fft.rfftfreq(width)[None, :]
+    radius = np.hypot(fx, fy)
+    radius[0, 0] = 1.0
+    amplitude = radius ** -float(exponent)
+    amplitude[0, 0] = 0.0
+    out = np.empty((height, width, channels), dtype=np.float32)
+    for k in range(channels):
+        spectrum = amplitude * (rng.standard_normal(amplitude.shape)
+                                + 1j * rng.standard_normal(amplitude.shape))
+        field = np.fft.irfft2(spectrum, s=(height, width))
+        low, high = np.percentile(field, (1, 99))
+        out[:, :, k] = (field - low) / max(high - low, 1e-9)
+    return out
+
+
+def _natural(rng, height, width):
+    """1/f statistics, colour correlated across channels as in photographs."""
+    luma = pink_noise(rng, height, width, rng.uniform(0.6, 1.4))
+    chroma = pink_noise(rng, height, width, rng.uniform(0.9, 1.6), 3) - 0.5
+    return _mix(_vivid(rng), _vivid(rng), luma[:, :, 0]) + rng.uniform(20, 80) * chroma
+
+
+def _value_noise_colour(rng, height, width):
+    noise = _stretch(fractal_noise(rng, height, width, rng.uniform(6, 48), 5, 0.55, 3))
+    low, high = _vivid(rng), _vivid(rng)
+    return low.astype(np.float32) + (high - low).astype(np.float32) * noise
+
+
+def _stripes(rng, height, width):
+    u, _ = _rotated(rng, height, width)
+    period = rng.uniform(3, 40)
+    # tanh(sharp sin(2 pi u / period)) reaches +-tanh(1) within period / (2 pi sharp) px
+    sharp = min(rng.uniform(1, 8), period / (2 * np.pi * _MIN_EDGE))
+    wave = np.sin(u * np.float32(2 * np.pi / period) + np.float32(rng.uniform(0, 2 * np.pi)))
+    return _mix(_vivid(rng), _vivid(rng), 0.5 + 0.5 * np.tanh(sharp * wave) / np.tanh(sharp))
+
+
+def _checkers(rng, height, width):
+    u, v = _rotated(rng, height, width)
+    period = np.float32(rng.uniform(4, 40))
+    product = np.sin(u * np.float32(np.pi) / period) * np.sin(v * np.float32(np.pi) / period)
+    sharp = min(6.0, float(period) / (np.pi * _MIN_EDGE))
+    return _mix(_vivid(rng), _vivid(rng), 0.5 + 0.5 * np.tanh(sharp * product))
+
+
+def _lattice(rng, height, width):
+    """Periodic 2-D patterns: dots, grids, weaves (sums of two gratings)."""
+    u, v = _rotated(rng, height, width)
+    period_u, period_v = rng.uniform(3, 24, 2).astype(np.float32)
+    wave = (np.cos(u * np.float32(2 * np.pi) / period_u)
+            + rng.uniform(0.3, 1.0) * np.cos(v * np.float32(2 * np.pi) / period_v))
+    sharp = min(4.0, float(min(period_u, period_v)) / (2 * np.pi * _MIN_EDGE))
+    return _mix(_vivid(rng), _vivid(rng), 0.5 + 0.5 * np.tanh(sharp * wave / 1.5))
+
+
+def _gradient(rng, height, width):
+    u, _ = _rotated(rng, height, width)
+    ramp = (u - u.min()) / max(float(u.max() - u.min()), 1e-6)
+    noise = fractal_noise(rng, height, width, rng.uniform(4, 24), 4, 0.5, 3) - 0.5
+    return _mix(_vivid(rng), _vivid(rng), ramp) + rng.uniform(40, 120) * noise
+
+
+def _grain(rng, height, width):
+    """Fine grain only (sand, gravel, concrete at a distance): cells of 1.5..3 px."""
+    noise = fractal_noise(rng, height, width, rng.uniform(1.5, 3.0), 2, 0.6, 3)
+    return _mix(_vivid(rng), _vivid(rng), _stretch(noise.mean(axis=2))) + 30 * (noise - 0.5)
+
+
+def _plain(rng, height, width):
+    """Smooth, low-texture surfaces (painted walls, plastic): hard, as in FlyingThings3D."""
+    noise = fractal_noise(rng, height, width, rng.uniform(40, 160), 3, 0.4, 3)
+    return _vivid(rng).astype(np.float32) + rng.uniform(5, 30) * (noise - 0.5)
+
+
+# (family, weight): a rich bank at many scales; plain surfaces are a minority, as in
+# FlyingThings3D, where most objects carry photographic or procedural textures.
+_SYNTHETIC_FAMILIES = ((_natural, 3), (_value_noise_colour, 2), (_stripes, 1.5),
+                       (_checkers, 1), (_lattice, 1), (_gradient, 1), (_grain, 1), (_plain, 0.7))
+_SYNTHETIC_WEIGHTS = np.array([w for _, w in _SYNTHETIC_FAMILIES]) / sum(
+    w for _, w in _SYNTHETIC_FAMILIES)
+
+
 def synthetic_texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
-    """Texture of a FlyingThings3D-like object or background, float32 H x W x 3 (BGR)."""
-    family = int(rng.integers(4))
-    if family == 0:  # coloured multi-scale noise
-        noise = _stretch(fractal_noise(rng, height, width, rng.uniform(6, 48), 5, 0.55, 3))
-        low, high = _vivid(rng), _vivid(rng)
-        base = low.astype(np.float32) + (high - low).astype(np.float32) * noise
-    elif family == 1:  # stripes, soft to hard edges
-        u, _ = _rotated(rng, height, width)
-        period = rng.uniform(3, 28)
-        # tanh(sharp sin(2 pi u / period)) reaches +-tanh(1) within period / (2 pi sharp) px
-        sharp = min(rng.uniform(1, 8), period / (2 * np.pi * _MIN_EDGE))
-        wave = np.sin(u * np.float32(2 * np.pi / period) + np.float32(rng.uniform(0, 2 * np.pi)))
-        base = _mix(_vivid(rng), _vivid(rng), 0.5 + 0.5 * np.tanh(sharp * wave) / np.tanh(sharp))
-    elif family == 2:  # checkers
-        u, v = _rotated(rng, height, width)
-        period = np.float32(rng.uniform(4, 32))
-        product = np.sin(u * np.float32(np.pi) / period) * np.sin(v * np.float32(np.pi) / period)
-        sharp = min(6.0, float(period) / (np.pi * _MIN_EDGE))
-        base = _mix(_vivid(rng), _vivid(rng), 0.5 + 0.5 * np.tanh(sharp * product))
-    else:  # linear colour gradient with a coloured noise overlay
-        u, _ = _rotated(rng, height, width)
-        ramp = (u - u.min()) / max(float(u.max() - u.min()), 1e-6)
-        noise = fractal_noise(rng, height, width, rng.uniform(4, 24), 4, 0.5, 3) - 0.5
-        base = _mix(_vivid(rng), _vivid(rng), ramp) + rng.uniform(40, 120) * noise
-    # fine luminance detail on every surface: what the correlation layer latches onto
-    detail = fractal_noise(rng, height, width, rng.uniform(2, 6), 3, 0.6) - 0.5
-    base = base + rng.uniform(15, 90) * detail
+    """Texture of a FlyingThings3D-like object or background, float32 H x W x 3 (BGR): a family
+    from the bank above, a random contrast (log-uniform 0.25..1.3 around the mean), fine
+    luminance detail of random strength (none on plain surfaces) and shading."""
+    index = int(rng.choice(len(_SYNTHETIC_FAMILIES), p=_SYNTHETIC_WEIGHTS))
+    family = _SYNTHETIC_FAMILIES[index][0]
+    base = family(rng, height, width)
+    mean = base.reshape(-1, 3).mean(axis=0)
+    contrast = np.float32(np.exp(rng.uniform(np.log(0.25), np.log(1.3))))
+    base = mean + contrast * (base - mean)
+    if family is not _plain:
+        # fine luminance detail: what the correlation layer latches onto
+        detail = fractal_noise(rng, height, width, rng.uniform(1.5, 6), 3, 0.6) - 0.5
+        base = base + rng.uniform(5, 70) * detail
     return (base * shading(rng, height, width, rng.uniform(0.1, 0.6))).astype(np.float32)
 
 

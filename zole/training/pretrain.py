@@ -52,11 +52,16 @@ class PretrainRun:
 
 
 def cpu_preset(run: PretrainRun) -> PretrainRun:
-    """The recipe of the shipped checkpoint: DispNetC width 0.25 on 256 x 256 crops of
-    3000 synthetic 320 x 320 pairs, 6k iterations of batch 4, lr halved at 4k, 5k, 5.6k."""
-    recipe = dataclasses.replace(run.recipe, batch_size=4, crop=(256, 256), iterations=6_000,
-                                 lr_steps=(4_000, 5_000, 5_600))
-    return dataclasses.replace(run, recipe=recipe, width=0.25, num_pairs=3000, val_every=1000)
+    """The recipe of the shipped checkpoint, sized to end well inside a 3-hour session on one
+    core of a 2-core machine: DispNetC width 0.25 on 256 x 256 crops of 4000 embedded synthetic
+    320 x 320 pairs (the FlyingThings3D-like source domain, disparities up to 80 px), 16k
+    iterations of batch 4 (about 0.25 s each at 1 thread), lr 4e-4 (measured: a lower loss
+    than Caffe's 1e-4 after 300 iterations, 26.2 against 27.5), halved at 8k, 11k, 13.5k, 15k.
+    The paper's schedule (1.2M iterations at 1e-4) is --preset paper."""
+    recipe = dataclasses.replace(run.recipe, batch_size=4, crop=(256, 256), iterations=16_000,
+                                 lr_steps=(8_000, 11_000, 13_500, 15_000),
+                                 solver=dataclasses.replace(run.recipe.solver, lr=4e-4))
+    return dataclasses.replace(run, recipe=recipe, width=0.25, num_pairs=4000, val_every=1000)
 
 
 def resolve_run(args) -> PretrainRun:
