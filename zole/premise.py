@@ -75,6 +75,9 @@ class MapStats:
     three_px: float
     mean: float                  # mean prediction over the valid pixels
     bin_ratio: Tuple[float, ...]  # mean prediction / mean truth per ground-truth bin (NaN: empty)
+    bin_epe: Tuple[float, ...] = ()       # EPE per ground-truth bin (NaN: empty)
+    bin_three_px: Tuple[float, ...] = ()  # 3-px error per ground-truth bin (NaN: empty)
+    three_px_far: float = math.nan  # 3-px error where the truth >= a tenth of the top bin edge
 
 
 @dataclass
@@ -213,21 +216,36 @@ def _map(prediction: torch.Tensor, row: int, shape) -> np.ndarray:
 class _MapSums:
     """Running sums of one map's errors and per-bin predictions over the valid pixels."""
 
-    def __init__(self, bins: int):
+    def __init__(self, bins: int, far_from: float = math.inf):
         self.abs_error = self.wrong = self.total = 0.0
         self.per_bin = np.zeros(bins)
+        self.error_per_bin = np.zeros(bins)
+        self.wrong_per_bin = np.zeros(bins)
+        self.far_from = far_from
+        self.far_wrong = self.far_count = 0.0
 
     def add(self, pred: np.ndarray, truth: np.ndarray, index: np.ndarray) -> None:
         error = np.abs(pred - truth)
+        wrong = ~(error <= THREE_PIXEL)  # non-finite counts as wrong
+        bins = len(self.per_bin)
         self.abs_error += float(error.sum())
-        self.wrong += float((~(error <= THREE_PIXEL)).sum())  # non-finite counts as wrong
+        self.wrong += float(wrong.sum())
         self.total += float(pred.sum())
-        self.per_bin += _bin_sums(pred, index, len(self.per_bin))
+        self.per_bin += _bin_sums(pred, index, bins)
+        self.error_per_bin += _bin_sums(error, index, bins)
+        self.wrong_per_bin += _bin_sums(wrong, index, bins)
+        far = truth >= self.far_from
+        self.far_wrong += float(wrong[far].sum())
+        self.far_count += float(far.sum())
 
-    def stats(self, count: int, truth_per_bin: np.ndarray) -> MapStats:
+    def stats(self, count: int, truth_per_bin: np.ndarray, pixels_per_bin: np.ndarray) -> MapStats:
         return MapStats(epe=self.abs_error / count, three_px=self.wrong / count,
                         mean=self.total / count,
-                        bin_ratio=tuple(float(v) for v in _ratio(self.per_bin, truth_per_bin)))
+                        bin_ratio=tuple(float(v) for v in _ratio(self.per_bin, truth_per_bin)),
+                        bin_epe=tuple(float(v) for v in _ratio(self.error_per_bin, pixels_per_bin)),
+                        bin_three_px=tuple(float(v) for v in _ratio(self.wrong_per_bin,
+                                                                     pixels_per_bin)),
+                        three_px_far=float(_ratio(self.far_wrong, self.far_count)))
 
 
 def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_truth=None,
@@ -254,7 +272,9 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
     edges = bin_edges(np.concatenate(finite), bins, percentile)
 
     predictors = {zoom: predictor_at(zoom) for zoom in [1.0] + zooms}
-    s_sums, d_sums = _MapSums(bins), {zoom: _MapSums(bins) for zoom in zooms}
+    far_from = float(edges[-1]) / 10  # "a tenth of the range": the top bin edge
+    s_sums = _MapSums(bins, far_from)
+    d_sums = {zoom: _MapSums(bins, far_from) for zoom in zooms}
     counts = {zoom: {"closer": 0, "pushed": 0, "towards": 0, "shift": 0.0} for zoom in zooms}
     truth_per_bin, pixels_per_bin, valid_pixels, truth_total = np.zeros(bins), np.zeros(bins, int), 0, 0.0
     for indices, batch in _batches(dataset, batch_size, progress, "premise"):
@@ -285,7 +305,7 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
                 count["towards"] += int((np.sign(d - s) == np.sign(gt - s))[pushed].sum())
                 count["shift"] += float((d - s).sum())
     comparisons = tuple(
-        ZoomComparison(zoom=zoom, d=d_sums[zoom].stats(valid_pixels, truth_per_bin),
+        ZoomComparison(zoom=zoom, d=d_sums[zoom].stats(valid_pixels, truth_per_bin, pixels_per_bin),
                        closer=counts[zoom]["closer"] / valid_pixels,
                        pushed=counts[zoom]["pushed"] / valid_pixels,
                        towards=(counts[zoom]["towards"] / counts[zoom]["pushed"]
@@ -296,7 +316,8 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
                          mean_truth=truth_total / valid_pixels, tolerance=float(tolerance),
                          bin_edges=tuple(float(e) for e in edges),
                          bin_pixels=tuple(int(c) for c in pixels_per_bin),
-                         s=s_sums.stats(valid_pixels, truth_per_bin), zooms=comparisons)
+                         s=s_sums.stats(valid_pixels, truth_per_bin, pixels_per_bin),
+                         zooms=comparisons)
 
 
 def prediction_summary(predict: Predictor, dataset, ground_truth=None, batch_size: int = 4,
@@ -448,6 +469,11 @@ def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftRe
     ratios += [[f"D (r = {c.zoom:g})"] + [_number(v, 2) for v in c.d.bin_ratio]
                for c in premise.zooms]
     second = _table(["GT bin (px)"] + bins, ratios)
+    accuracy = _table(["GT bin (px)"] + bins,
+                      [["S: EPE"] + [_number(v, 2) for v in premise.s.bin_epe],
+                       ["S: 3-px error"] + [_percent(v) for v in premise.s.bin_three_px]])
+    far = (f"3-px error of S where the truth is at least a tenth of the top bin edge "
+           f"({edges[-1] / 10:.1f} px): {_percent(premise.s.three_px_far)}.")
     third = _table(["self-training r", "iterations", "mean S before", "mean S after", "after / before",
                     "EPE before", "EPE after", "L1 to D first", "L1 to D last"],
                    [[f"{d.zoom:g}" + (" (control)" if d.zoom == 1.0 else ""), str(d.iterations),
@@ -465,6 +491,7 @@ def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftRe
             f"{premise.mean_truth:.3f} px. {verdict}\n\n"
             f"D against S and the ground truth (valid pixels):\n\n{first}\n\n"
             f"Mean prediction / mean truth per ground-truth bin:\n\n{second}\n\n"
+            f"The model (S) per ground-truth bin:\n\n{accuracy}\n\n{far}\n\n"
             f"Target-only self-training (L1 to D, no ground truth); mean S over every pixel "
             f"of the pairs:\n\n"
             f"{third}\n")

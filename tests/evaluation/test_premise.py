@@ -54,6 +54,14 @@ def test_a_zoomed_prediction_equal_to_the_truth_is_closer_everywhere():
     assert result.s.epe == pytest.approx(0.5 * truth.mean())
     assert result.s.three_px == pytest.approx(np.mean(0.5 * truth > 3))
     assert result.s.bin_ratio == pytest.approx((0.5,) * 4)
+    edges = np.asarray(result.bin_edges)
+    for k in range(4):
+        inside = (truth >= edges[k]) & ((truth < edges[k + 1]) if k < 3 else (truth <= edges[4]))
+        assert result.s.bin_epe[k] == pytest.approx(0.5 * truth[inside].mean())
+        assert result.s.bin_three_px[k] == pytest.approx(np.mean(0.5 * truth[inside] > 3))
+    far = truth >= edges[-1] / 10
+    assert 0 < far.sum() < truth.size
+    assert result.s.three_px_far == pytest.approx(np.mean(0.5 * truth[far] > 3))
     assert [c.zoom for c in result.zooms] == [1.5, 2.0]
     for comparison in result.zooms:
         assert comparison.closer == 1.0 and comparison.towards == 1.0 and comparison.pushed == 1.0
