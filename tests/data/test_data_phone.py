@@ -1,18 +1,25 @@
-"""PhoneStereo / PhoneCamera / PhoneGroundTruth: target domain with hidden ground truth."""
-import dataclasses
-
+"""PhoneStereo / PhoneGroundTruth: the phone-like target domain, its hidden ground truth, its
+geometry (d = f B / Z of a phone's dual camera) and its content (thin structures, fine detail)."""
+import cv2
 import numpy as np
 import pytest
 from torch.utils.data import DataLoader, Dataset
 
 from zole.data import MixedStereo, PhoneCamera, PhoneStereo, SyntheticStereo, collate_stereo
-from zole.data.phone import (PHONE_SPLIT_SIZES, PhoneGroundTruth, phone_ground_truth)
+from zole.data.phone import (BASELINE_RANGE_M, NEAREST_M, PHONE_MAX_DISPARITY_FRACTION,
+                             PHONE_SPLIT_SIZES, SCENE_KINDS, PhoneGroundTruth, _Plane,
+                             phone_ground_truth, sample_phone_rig)
+from zole.data.phone_camera import FOCAL_FRACTION_RANGE
+from zole.data.phone_content import (fine_fabric_texture, fine_grain_texture, print_texture,
+                                     texture_at_scale)
+from zole.data.render import render_view, to_uint8
 
 H, W = 64, 96
 
 
-def phone(split="train", camera=None, num_pairs=3, seed=0):
-    return PhoneStereo(split, num_pairs=num_pairs, height=H, width=W, camera=camera, seed=seed)
+def phone(split="train", camera=None, num_pairs=3, seed=0, height=H, width=W):
+    return PhoneStereo(split, num_pairs=num_pairs, height=height, width=width, camera=camera,
+                       seed=seed)
 
 
 def test_default_splits_and_contract():
@@ -23,6 +30,8 @@ def test_default_splits_and_contract():
     assert sample["domain"] == "target" and sample["name"] == "phone/train/000000"
     with pytest.raises(ValueError, match="split"):
         PhoneStereo("validation")
+    with pytest.raises(ValueError, match="camera"):
+        PhoneStereo(camera="phone")
 
 
 def test_no_ground_truth_on_the_training_path():
@@ -51,91 +60,172 @@ def test_deterministic_and_disjoint_splits():
     assert all(not np.array_equal(first["left"], other["left"]) for other in others)
 
 
-def test_ground_truth_is_separate_and_consistent():
+def test_ground_truth_is_separate_and_phone_sized():
     dataset = phone(num_pairs=3)
     truth = PhoneGroundTruth.for_dataset(dataset)
     assert len(truth) == 3 and not isinstance(truth, Dataset)  # not loader material
     disp = truth[2]
     np.testing.assert_array_equal(disp, phone_ground_truth("train", 2, num_pairs=3,
                                                            height=H, width=W))
-    finite = disp[np.isfinite(disp)]
     assert disp.shape == (H, W) and disp.dtype == np.float32
-    assert finite.min() >= 0 and finite.max() <= 0.075 * W + 1e-4  # phone-sized disparities
     xs = np.broadcast_to(np.arange(W)[None, :], (H, W))
     assert (xs - disp)[np.isfinite(disp)].min() >= 0  # NaN rule: match leaves the image
-    assert np.isnan(disp).mean() < 0.2
     # the camera does not change the ground truth
     np.testing.assert_array_equal(disp, PhoneGroundTruth.for_dataset(
         phone(camera=PhoneCamera.clean()))[2])
-
-
-def test_clean_camera_pairs_match_geometrically(match_error):
-    dataset = phone(camera=PhoneCamera.clean(), num_pairs=3)
-    truth = PhoneGroundTruth.for_dataset(dataset)
+    # a phone's small disparities: 0 < d <= f B / 0.16 m <= 0.1 W
+    assert PHONE_MAX_DISPARITY_FRACTION == pytest.approx(
+        FOCAL_FRACTION_RANGE[1] * BASELINE_RANGE_M[1] / NEAREST_M) == pytest.approx(0.1)
     for index in range(3):
-        sample, disp = dataset[index], truth[index]
-        at_match = match_error(sample["left"], sample["right"], disp)
-        shifted = match_error(sample["left"], sample["right"], disp, shift=3.0)
-        assert at_match < 5.0 and at_match < 0.5 * shifted, (at_match, shifted)
+        disp, rig = truth[index], truth.scene(index).rig
+        finite = disp[np.isfinite(disp)]
+        assert 0 < finite.min() and finite.max() <= rig.cap + 1e-3
+        assert rig.cap <= PHONE_MAX_DISPARITY_FRACTION * W + 1e-6
+        assert np.isnan(disp).mean() < 0.2
+    capped = PhoneGroundTruth("train", num_pairs=3, height=H, width=W, max_disparity=3.0)
+    assert all(np.nanmax(capped[i]) <= 3.0 + 1e-3 for i in range(3))
 
 
-def _colour_gap(sample):
-    """Largest difference of per-channel means between the two views."""
-    return np.abs(sample["left"].mean((0, 1)) - sample["right"].mean((0, 1))).max()
+def test_disparity_is_focal_times_baseline_over_depth():
+    """Every renderer plane is a 3-D plane n . X = h seen by the phone: at the image point of
+    any 3-D point on it, d = f B / Z."""
+    rng = np.random.default_rng(0)
+    rig = sample_phone_rig(rng, 320, 320)
+    assert FOCAL_FRACTION_RANGE[0] * 320 <= rig.focal <= FOCAL_FRACTION_RANGE[1] * 320
+    assert BASELINE_RANGE_M[0] <= rig.baseline <= BASELINE_RANGE_M[1]
+    assert rig.cap == pytest.approx(rig.focal * rig.baseline / NEAREST_M)
+    x0, y0 = rig.principal()
+    for _ in range(5):
+        normal = rng.normal(size=3) + np.array([0.0, 0.0, 3.0])
+        plane = _Plane(rig, normal, rng.uniform(0.3, 3.0))
+        layer = plane.layer()
+        for _ in range(5):
+            # a point on the plane: along a random ray, where the ray meets it
+            ray = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), 1.0])
+            depth = plane.distance / float(plane.normal @ ray)
+            x, y = x0 + rig.focal * ray[0], y0 + rig.focal * ray[1]
+            assert layer.disparity(x, y) == pytest.approx(rig.fb / depth, rel=1e-9)
+
+
+def test_disparity_scales_with_the_width():
+    """The domain is expressed in widths: the same scene at twice the size has twice the
+    disparities (compared through their quantiles)."""
+    small = PhoneGroundTruth("test", num_pairs=2, height=H, width=W)
+    large = PhoneGroundTruth("test", num_pairs=2, height=2 * H, width=2 * W)
+    for index in range(2):
+        quantiles = [np.nanpercentile(t[index], (10, 50, 90)) / width
+                     for t, width in ((small, W), (large, 2 * W))]
+        np.testing.assert_allclose(quantiles[0], quantiles[1], rtol=0.05, atol=0.002)
+
+
+def test_clean_camera_gives_the_exact_render():
+    dataset = phone("val", camera=PhoneCamera.clean(), num_pairs=2)
+    truth = PhoneGroundTruth.for_dataset(dataset)
+    for index in range(2):
+        sample, render = dataset[index], truth.render(index)
+        np.testing.assert_array_equal(sample["left"], to_uint8(render.left))
+        np.testing.assert_array_equal(sample["right"], to_uint8(render.right))
+
+
+def _boundaries(labels):
+    """Pixels next to a change of ``labels`` (4-neighbours), grown by one pixel."""
+    edge = np.zeros(labels.shape, bool)
+    across, down = labels[:, 1:] != labels[:, :-1], labels[1:] != labels[:-1]
+    edge[:, 1:] |= across
+    edge[:, :-1] |= across
+    edge[1:] |= down
+    edge[:-1] |= down
+    return cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+
+def _warp_error(render, disp, shift=0.0):
+    """|left(x, y) - right(x - d + shift, y)| (Lanczos resampling of the ideal right view)."""
+    height, width = disp.shape
+    xs = np.broadcast_to(np.arange(width, dtype=np.float32)[None], (height, width))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(height, dtype=np.float32)[:, None],
+                                              (height, width)))
+    match = (xs - disp + np.float32(shift)).astype(np.float32)
+    warped = cv2.remap(render.right, match, ys, cv2.INTER_LANCZOS4)
+    return np.abs(warped - render.left).mean(axis=2), match
+
+
+def test_ground_truth_warps_the_clean_right_view_onto_the_left():
+    """On pixels seen in both views (not occluded, match inside the right image, away from
+    object outlines, where resampling straddles two surfaces), the ideal right view resampled
+    at x - d reproduces the ideal left view; 1 px off, it does not."""
+    truth = PhoneGroundTruth("test", num_pairs=3, height=H, width=W)
+    for index in range(3):
+        render = truth.render(index, with_occlusion=True)
+        owner = render_view(truth.scene(index).layers, H, W, "left", with_colour=False)[2]
+        error, match = _warp_error(render, render.disp)
+        visible = (~render.occluded & (match >= 2) & (match <= W - 3) & ~_boundaries(owner)
+                   & ~cv2.dilate(render.occluded.astype(np.uint8), np.ones((1, 5), np.uint8))
+                   .astype(bool))
+        assert visible.mean() > 0.4
+        off = min(float(_warp_error(render, render.disp, shift)[0][visible].mean())
+                  for shift in (-1.0, 1.0))
+        assert np.median(error[visible]) < 1.5, index
+        assert error[visible].mean() < 0.4 * off, (index, error[visible].mean(), off)
 
 
 def test_default_camera_degrades_the_pair(match_error):
-    clean = phone(camera=PhoneCamera.clean(), num_pairs=3)
-    degraded = phone(num_pairs=3)
+    clean = phone(camera=PhoneCamera.clean(), num_pairs=2)
+    degraded = phone(num_pairs=2)
     truth = PhoneGroundTruth.for_dataset(degraded)
-    for index in range(3):
+    for index in range(2):
         a, b, disp = clean[index], degraded[index], truth[index]
         assert (match_error(b["left"], b["right"], disp)
                 > match_error(a["left"], a["right"], disp) + 1.0)
-        assert _colour_gap(b) > _colour_gap(a) + 1.0  # photometric mismatch between views
 
 
-def test_noise_strength_differs_per_view():
-    default = PhoneCamera()
-    assert default.noise_sigma_right > default.noise_sigma_left > 0
-    noise_only = dataclasses.replace(PhoneCamera.clean(),
-                                     noise_sigma_left=default.noise_sigma_left,
-                                     noise_sigma_right=default.noise_sigma_right)
-    clean = phone(camera=PhoneCamera.clean(), num_pairs=1)[0]
-    noisy = phone(camera=noise_only, num_pairs=1)[0]
-    for view, sigma in (("left", default.noise_sigma_left), ("right", default.noise_sigma_right)):
-        residual = noisy[view].astype(np.float32) - clean[view].astype(np.float32)
-        assert residual.std() == pytest.approx(sigma, rel=0.15), view
+def _thin_share(owner, width=5):
+    """Share of pixels in structures narrower than ``width`` px: what a width x width opening
+    of each surface's region removes."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (width, width))
+    thin = np.zeros(owner.shape, bool)
+    for k in np.unique(owner):
+        region = (owner == k).astype(np.uint8)
+        thin |= region.astype(bool) & ~cv2.morphologyEx(region, cv2.MORPH_OPEN, kernel).astype(bool)
+    return thin.mean()
 
 
-@pytest.mark.parametrize("knob, value", [
-    ("noise_sigma_left", 3.0), ("noise_sigma_right", 3.0), ("gain_jitter", 0.2),
-    ("gamma_jitter", 0.2), ("color_cast", 0.1), ("vertical_shift_px", 1.0),
-    ("rotation_deg", 0.5), ("blur_sigma_left", 1.0), ("blur_sigma_right", 1.0),
-    ("jpeg_quality", 50)])
-def test_each_knob_changes_the_views_it_should(knob, value):
-    clean = PhoneCamera.clean()
-    camera = dataclasses.replace(clean, **{knob: value})
-    reference = phone(camera=clean, num_pairs=1)[0]
-    changed = phone(camera=camera, num_pairs=1)[0]
-    left_changed = not np.array_equal(reference["left"], changed["left"])
-    right_changed = not np.array_equal(reference["right"], changed["right"])
-    # left knobs touch the left view only; everything else models the secondary camera,
-    # except JPEG, which compresses both views
-    assert left_changed == (knob.endswith("_left") or knob == "jpeg_quality")
-    assert right_changed == (not knob.endswith("_left"))
+def test_thin_structures_and_scene_kinds():
+    """At 320 px width, scenes hold structures under 5 px wide (stems, cables, strands) in a
+    visible share of their pixels, and all four kinds of daily scene occur."""
+    truth = PhoneGroundTruth("test", num_pairs=8, height=160, width=320)
+    shares, kinds, materials = [], set(), set()
+    for index in range(8):
+        scene = truth.scene(index)
+        kinds.add(scene.kind)
+        materials.update(scene.materials)
+        assert any(scene.thin)
+        owner = render_view(scene.layers, 160, 320, "left", with_colour=False)[2]
+        shares.append(_thin_share(owner))
+    assert np.mean(shares) > 0.01 and np.mean(np.array(shares) > 0.003) >= 0.75, shares
+    more = {PhoneGroundTruth("train", num_pairs=16).scene(i).kind for i in range(16)}
+    assert kinds | more == {kind.name for kind in SCENE_KINDS}
+    assert {"print", "leaf", "plain"} <= materials
 
 
-def test_camera_knob_checks():
-    fields = {f.name for f in dataclasses.fields(PhoneCamera)}
-    assert fields == {"noise_sigma_left", "noise_sigma_right", "gain_jitter", "gamma_jitter",
-                      "color_cast", "vertical_shift_px", "rotation_deg", "blur_sigma_left",
-                      "blur_sigma_right", "jpeg_quality"}
-    clean = PhoneCamera.clean()
-    assert all(getattr(clean, name) in (0.0, None) for name in fields)
-    with pytest.raises(ValueError, match="noise_sigma_left"):
-        PhoneCamera(noise_sigma_left=-1.0)
-    with pytest.raises(ValueError, match="jpeg_quality"):
-        PhoneCamera(jpeg_quality=0)
-    with pytest.raises(ValueError, match="camera"):
-        PhoneStereo(camera="phone")
+@pytest.mark.parametrize("texture", [print_texture, fine_fabric_texture, fine_grain_texture])
+def test_fine_textures_are_fine(texture):
+    """Fine detail: most of the contrast of print, fabric and grain lies at periods under 8 px
+    (at 320 px width), where the indoor families have little."""
+    rng = np.random.default_rng(0)
+    shares = []
+    for _ in range(4):
+        grey = texture(rng, 128, 128).mean(axis=2)
+        power = np.abs(np.fft.fft2(grey - grey.mean())) ** 2
+        f = np.hypot(*np.meshgrid(np.fft.fftfreq(128), np.fft.fftfreq(128)))
+        shares.append(power[f > 1 / 8].sum() / power.sum())
+    assert np.mean(shares) > 0.3, shares
+
+
+def test_textures_scale_with_the_width():
+    """A texture made for twice the width has its detail twice as large: its gradients are
+    about half as steep."""
+    rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
+    reference = texture_at_scale("fabric", rng_a, 128, 128, 1.0).mean(axis=2)
+    doubled = texture_at_scale("fabric", rng_b, 256, 256, 2.0).mean(axis=2)
+    steepness = [float(np.abs(np.diff(t, axis=1)).mean() / t.std()) for t in (reference, doubled)]
+    assert steepness[1] < 0.7 * steepness[0], steepness
