@@ -1,10 +1,15 @@
 #!/usr/bin/env python
 """Adapt a pretrained DispNetC to a new camera with Zoom and Learn (Algorithm 1).
 
-With no arguments (--preset cpu; any other argument makes the default --preset paper): the shipped model is adapted to the embedded phone-like target domain with
-the embedded synthetic domain, sized for a 2-core CPU (--preset cpu), then a before/after table
-is printed (target test split: PSNR/SSIM of the synthesised left image, EPE/3-px error from the
-hidden ground truth; synthetic test split: EPE/3-px error).
+With no arguments (--preset cpu; any other argument makes the default --preset paper): the
+shipped model is adapted to the embedded phone-like target domain with the embedded synthetic
+domain, sized for a 2-core CPU (--preset cpu); batches are 0.19 target as in the paper
+(--target-fraction, --batch-mix). Then OUT/results.md gets the before/after tables of this run:
+target test split - the starting model, best.pt, last.pt and StereoSGBM, PSNR/SSIM of the
+synthesised left image, EPE/3-px error from the hidden ground truth, the 3-px error change
+relative to the start and the PSNR change in dB; synthetic test split - EPE/3-px error and
+their relative change (goal: at most 5% worse). Networks are fed at --test-scale (4/3) times
+the pairs' size in validation and test, as the paper feeds its 768 x 768 pairs at 1024 x 1024.
 
     python tools/train_zole.py                                    # the embedded default
     python tools/train_zole.py --preset paper --target folder --target-root PAIRS \\

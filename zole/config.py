@@ -54,6 +54,14 @@ class GraphConfig:
 ZOLE_MODES: Tuple[str, ...] = ("zole", "zole-s", "dispnetc-80", "tonioni")
 # How the graph term is weighed against the per-pixel L1 (zole.training.zole_train).
 GRAPH_NORMALIZATIONS: Tuple[str, ...] = ("patch", "pixel")
+# How the batches mix target and synthetic pairs (zole.data.mixed.MixedStereo).
+BATCH_MIXES: Tuple[str, ...] = ("fraction", "list")
+# The phone experiment's training pairs (Sec. 5.1): N_dom = 1900 target, N_syn = 8000
+# synthetic. Algorithm 1 shuffles them into one list, so a batch is 1900 / 9900 = 0.19 target.
+PAPER_TARGET_FRACTION: float = 1900 / (1900 + 8000)
+# The phone pairs are 768 x 768 for training and "fed to the CNN at a fixed resolution of
+# 1024 x 1024" for validation and testing (Sec. 5.1): 4/3 of the training pairs' size.
+PAPER_TEST_SCALE: float = 1024 / 768
 
 
 @dataclass
@@ -77,5 +85,17 @@ class ZoleConfig:
                 "per-pixel L1"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
+    batch_mix: str = field(default="fraction", metadata={
+        "choices": BATCH_MIXES,
+        "help": "fraction: every block of 100 or more list slots holds exactly "
+                "--target-fraction of target pairs, at random places (the paper's share whatever "
+                "the pair counts); list: Algorithm 1's shuffled list of all pairs (target share "
+                "= num_target / (num_target + num_synthetic))"})
+    target_fraction: float = field(default=PAPER_TARGET_FRACTION, metadata={
+        "help": "--batch-mix fraction: share of target pairs in the batches, 0 < F < 1 "
+                "(the paper's 1900 / (1900 + 8000))"})
+    test_scale: float = field(default=PAPER_TEST_SCALE, metadata={
+        "help": "validation and test pairs are fed to the network at this times their size "
+                "(the paper: 768 -> 1024 = 4/3; then adapted to a multiple of 64)"})
     graph: GraphConfig = field(default_factory=GraphConfig)
     solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))

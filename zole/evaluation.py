@@ -23,18 +23,29 @@ except ImportError:  # pragma: no cover
     tqdm = None
 
 
-def model_predictor(model, zoom: float = 1.0, resolution=None, device=None) -> Callable:
+def model_predictor(model, zoom: float = 1.0, resolution=None, device=None,
+                    scale: float = 1.0) -> Callable:
     """A batch predictor (B x 3 x H x W 0..255 -> B x 1 x H x W positive) for a torch model;
-    ``resolution`` (H, W) feeds the network at that size (the paper tests phones at 1024 x 1024)."""
+    ``resolution`` (H, W) feeds the network at that size (the paper tests phones at 1024 x 1024),
+    ``scale`` at round(scale H) x round(scale W) of each batch's own size (1024 / 768 = 4/3 for
+    the paper's pairs), both then adapted to multiples of 64 by the deploy pipeline. The
+    disparity comes back at the pair's size, multiplied by W / W_fed."""
+    if resolution is not None and scale != 1.0:
+        raise ValueError(f"model_predictor: give resolution {resolution} or scale {scale}, not both")
+    if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+        raise ValueError(f"model_predictor: scale must be a positive number, got {scale!r}")
     device = device or next(model.parameters()).device
 
     def predict(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         left, right = left.to(device), right.to(device)
-        if resolution is None:
-            return predict_tensor(model, left, right, zoom=zoom).cpu()
         height, width = left.shape[-2:]
-        fed = predict_tensor(model, resample(left, resolution), resample(right, resolution), zoom=zoom)
-        return (resample(fed, (height, width)) * (width / resolution[1])).cpu()
+        fed = resolution
+        if fed is None and scale != 1.0:
+            fed = (max(1, round(scale * height)), max(1, round(scale * width)))
+        if fed is None:
+            return predict_tensor(model, left, right, zoom=zoom).cpu()
+        out = predict_tensor(model, resample(left, fed), resample(right, fed), zoom=zoom)
+        return (resample(out, (height, width)) * (width / fed[1])).cpu()
 
     return predict
 

@@ -18,7 +18,8 @@
    the time of every stage; ``results.json`` with every number.
 
 Presets: ``cpu`` is ``tools/train_zole.py --preset cpu`` for every mode (320 x 320 pairs,
-360 iterations) and finishes within an hour on a 2-core machine; ``paper`` uses the paper's
+360 iterations, tested fed at 427 x 427: the paper's 1024 / 768) and finishes within an hour
+on a 2-core machine; ``paper`` uses the paper's
 sizes (768 x 768 phone pairs, 1900 / 320 / 320, 8000 synthetic pairs, 10^4 iterations, tests
 at 1024 x 1024), for a GPU.
 """
@@ -88,7 +89,9 @@ def preset(config: ReproduceConfig) -> _Preset:
     """The sizes of ``config.preset``, then the overrides of ``config``."""
     if config.preset == "cpu":
         run = cpu_preset(ZoleRun())
-        chosen = _Preset(run, num_test=run.num_val, test_resolution=None,
+        # the paper's test resolution relative to the training pairs (1024 / 768): 320 -> 427
+        fed = tuple(round(run.zole.test_scale * size) for size in run.image_size)
+        chosen = _Preset(run, num_test=run.num_val, test_resolution=fed,
                          resolutions=("192", "256", "320", "384", "448", "512", "640"),
                          max_disparity=run.proxy_max_disparity)
     elif config.preset == "paper":

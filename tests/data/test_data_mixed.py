@@ -1,4 +1,4 @@
-"""collate_stereo and MixedStereo (the shuffled list of Algorithm 1)."""
+"""collate_stereo and MixedStereo (the list of Algorithm 1: shuffled, or with a fixed target share)."""
 import numpy as np
 import pytest
 import torch
@@ -6,6 +6,7 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 
 from zole.data import MixedStereo, collate_stereo, make_sample
+from zole.data.mixed import fraction_block
 
 
 class Tagged(Dataset):
@@ -103,3 +104,75 @@ def test_synthetic_role_needs_ground_truth():
         mixed[position]
     with pytest.raises(IndexError):
         mixed[2]
+
+
+@pytest.mark.parametrize("fraction, block", [(0.19, (100, 19)), (1900 / 9900, (198, 38)),
+                                             (0.5, (100, 50)), (1 / 3, (102, 34)),
+                                             (0.0123, (813, 10))])
+def test_fraction_block_is_exact(fraction, block):
+    assert fraction_block(fraction) == block
+    length, targets = block
+    assert abs(targets / length - fraction) < 1 / (1000 * length)  # the best p/q, q <= 1000
+
+
+@pytest.mark.parametrize("bad", [0, 1, -0.1, 1.5, 0.0001, True, "0.2"])
+def test_fraction_block_refuses_shares_outside_the_open_interval(bad):
+    with pytest.raises(ValueError, match="target_fraction"):
+        fraction_block(bad)
+
+
+def _roles(mixed, epochs):
+    out = []
+    for epoch in range(epochs):
+        mixed.set_epoch(epoch)
+        out.append(mixed.is_target.copy())
+    return np.concatenate(out)
+
+
+def test_fraction_mode_holds_the_share_in_every_block_whatever_the_pool_sizes():
+    # 5 target and 7 synthetic pairs, but every block of 100 slots is 19 target
+    mixed = MixedStereo(Tagged("t", 5, False, "target"), Tagged("s", 7, True, "synthetic"), seed=1,
+                        target_fraction=0.19)
+    assert len(mixed) == 100
+    roles = _roles(mixed, 6)
+    assert [int(block.sum()) for block in roles.reshape(6, 100)] == [19] * 6
+    per_batch = roles.reshape(-1, 4).sum(axis=1)  # a batch's count varies as in a shuffled list
+    assert set(per_batch.tolist()) >= {0, 1, 2}
+    assert roles[:100].tolist() != roles[100:200].tolist()  # fresh placement per block
+    again = MixedStereo(Tagged("t", 5, False, "target"), Tagged("s", 7, True, "synthetic"), seed=1,
+                        target_fraction=0.19)
+    assert np.array_equal(_roles(again, 6), roles)
+    other = MixedStereo(Tagged("t", 5, False, "target"), Tagged("s", 7, True, "synthetic"), seed=2,
+                        target_fraction=0.19)
+    assert not np.array_equal(_roles(other, 6), roles)
+    half = MixedStereo(Tagged("t", 5, False, "target"), Tagged("s", 7, True, "synthetic"), seed=1,
+                       target_fraction=0.5)
+    assert _roles(half, 6).mean() == 0.5
+
+
+def test_fraction_mode_visits_each_pool_pair_once_per_pass_with_that_pass_as_epoch():
+    target, synthetic = Tagged("t", 7, False, "target"), Tagged("s", 11, True, "synthetic")
+    mixed = MixedStereo(target, synthetic, seed=0, target_fraction=0.25)
+    seen = {"t": [], "s": []}
+    for epoch in range(3):  # 75 target and 225 synthetic draws
+        mixed.set_epoch(epoch)
+        for position in range(len(mixed)):
+            sample = mixed[position]
+            prefix, index = sample["name"].split("/")
+            pool = target if prefix == "t" else synthetic
+            seen[prefix].append((pool.epoch, int(index)))
+            assert (sample["disp"] is None) == (prefix == "t")
+            assert sample["domain"] == ("target" if prefix == "t" else "synthetic")
+    for prefix, count in (("t", 7), ("s", 11)):
+        draws = seen[prefix]
+        for start in range(0, len(draws) - count + 1, count):
+            chunk = draws[start:start + count]
+            assert {epoch for epoch, _ in chunk} == {start // count}  # the pool's pass
+            assert sorted(index for _, index in chunk) == list(range(count))  # each pair once
+    assert [index for _, index in seen["t"][:7]] != list(range(7))  # shuffled
+
+
+def test_fraction_mode_needs_both_pools():
+    with pytest.raises(ValueError, match="needs target and synthetic pairs"):
+        MixedStereo(Tagged("t", 0, False, "target"), Tagged("s", 3, True, "synthetic"), 0,
+                    target_fraction=0.19)

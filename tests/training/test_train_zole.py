@@ -1,4 +1,5 @@
-"""Algorithm 1 end to end on tiny data: modes, exact resume, NaN guard, DDP equivalence."""
+"""Algorithm 1 end to end on tiny data: modes, batch mix, test scale, exact resume, NaN guard,
+DDP equivalence."""
 import argparse
 import json
 import os
@@ -6,14 +7,18 @@ import socket
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
-from zole.checkpoint import read_checkpoint
+from zole.checkpoint import load_checkpoint, read_checkpoint
 from zole.cli import add_dataclass_arguments
 from zole.config import ZoleConfig
+from zole.data import MixedStereo
+from zole.evaluation import model_predictor
 from zole.training import zole_train
 from zole.training.engine import TrainingDiverged
+from zole.training.stream import BatchStream
 from zole.training.zole_train import ZoleRun, resolve_run, train_zole
 
 
@@ -37,6 +42,91 @@ def test_defaults_are_the_papers():
     cpu = _run(["--preset", "cpu"])
     assert cpu.zole.solver.lr == 5e-5 and cpu.zole.zoom == 1.5 and cpu.zole.iterations < 10_000
     assert _run(["--preset", "cpu", "--iterations", "7"]).zole.iterations == 7  # flags beat the preset
+
+
+def test_batch_mix_and_test_scale_defaults_are_the_papers_in_both_presets():
+    for run in (_run([]), _run(["--preset", "cpu"])):
+        assert run.zole.batch_mix == "fraction"
+        assert run.zole.target_fraction == pytest.approx(1900 / 9900)  # 0.19
+        assert run.zole.test_scale == pytest.approx(1024 / 768)
+    cpu = _run(["--preset", "cpu"])
+    # the pools keep the paper's 1900 : 8000, so --batch-mix list gives the same share
+    assert cpu.num_target / (cpu.num_target + cpu.num_synthetic) == pytest.approx(1900 / 9900, abs=1e-3)
+    assert round(cpu.zole.test_scale * cpu.image_size[0]) == 427
+    flagged = _run(["--preset", "cpu", "--target-fraction", "0.5", "--batch-mix", "list", "--test-scale", "1"])
+    assert (flagged.zole.target_fraction, flagged.zole.batch_mix, flagged.zole.test_scale) == (0.5, "list", 1.0)
+
+
+def _target_counts(run, batches):
+    """Target pairs in each of the first ``batches`` batches of the run's stream (roles only:
+    no pair is rendered)."""
+    train, shuffle, _ = zole_train._datasets(run)
+    stream = BatchStream(train, run.zole.batch_size, run.seed, shuffle=shuffle)
+    counts, current = [], None
+    for iteration in range(batches):
+        count = 0
+        for epoch, index in stream.indices(iteration):
+            if epoch != current:
+                train.set_epoch(epoch)
+                current = epoch
+            count += bool(train.is_target[index])
+        counts.append(count)
+    return np.array(counts)
+
+
+@pytest.mark.parametrize("mode", ["zole", "tonioni"])
+def test_batch_mix_follows_the_target_fraction(tiny_checkpoint, tiny_args, tmp_path, mode):
+    # 6 target and 6 synthetic pairs: the literal list would be half target
+    args = lambda *extra: tiny_args(tiny_checkpoint, tmp_path, "--mode", mode, *extra)  # noqa: E731
+    counts = _target_counts(_run(args()), 1000)
+    assert counts.mean() / 4 == pytest.approx(1900 / 9900, abs=0.01)
+    assert set(counts.tolist()) >= {0, 1, 2}  # per-batch counts vary, as in a shuffled list
+    assert np.array_equal(_target_counts(_run(args()), 1000), counts)  # deterministic per seed
+    assert not np.array_equal(_target_counts(_run(args("--seed", "1")), 1000), counts)
+    half = _target_counts(_run(args("--target-fraction", "0.5")), 1000)
+    assert half.mean() / 4 == pytest.approx(0.5, abs=0.01)
+    listed = _target_counts(_run(args("--batch-mix", "list", "--num-target", "2")), 1000)
+    assert listed.mean() / 4 == pytest.approx(2 / 8, abs=0.01)  # the pools' share
+
+
+def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path):
+    train, shuffle, _ = zole_train._datasets(_run(tiny_args(tiny_checkpoint, tmp_path, "--mode", "dispnetc-80")))
+    assert shuffle and not isinstance(train, MixedStereo)
+
+
+def test_bad_target_fraction_is_one_line(tiny_checkpoint, tiny_args, tmp_path):
+    with pytest.raises(ValueError, match="target_fraction"):
+        train_zole(_run(tiny_args(tiny_checkpoint, tmp_path, "--target-fraction", "1")), argv=["test"],
+                   progress=False)
+
+
+def test_validation_feeds_the_network_at_the_test_scale(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+    scales = []
+    real = zole_train.model_predictor
+
+    def recording(model, *args, **kwargs):
+        scales.append(kwargs.get("scale"))
+        return real(model, *args, **kwargs)
+
+    monkeypatch.setattr(zole_train, "model_predictor", recording)
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2", "--test-scale", "1.5"))
+    train_zole(run, argv=["test"], progress=False)
+    assert scales == [1.5, 1.5]  # iterations 0 and 2
+
+
+def test_model_predictor_scale_feeds_the_scaled_size(tiny_checkpoint):
+    model = load_checkpoint(tiny_checkpoint)
+    seen = []
+    model.register_forward_pre_hook(lambda module, inputs: seen.append(tuple(inputs[0].shape[-2:])))
+    torch.manual_seed(0)
+    left, right = torch.rand(2, 3, 96, 128) * 255, torch.rand(2, 3, 96, 128) * 255
+    scaled = model_predictor(model, scale=4 / 3)(left, right)
+    assert seen == [(128, 192)]  # 128 x 171, adapted to multiples of 64
+    fixed = model_predictor(model, resolution=(128, 171))(left, right)
+    assert scaled.shape == (2, 1, 96, 128) and torch.equal(scaled, fixed)
+    assert not torch.equal(scaled, model_predictor(model)(left, right))
+    with pytest.raises(ValueError, match="not both"):
+        model_predictor(model, resolution=(128, 171), scale=1.5)
 
 
 @pytest.mark.parametrize("mode", ["zole", "zole-s", "dispnetc-80", "tonioni"])

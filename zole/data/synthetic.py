@@ -90,7 +90,7 @@ def _object(rng, height, width, low, high):
         scale = _OBJECT_SCALE if kind == "solid" else _SMALL_SCALE
         radius = shortest * float(np.exp(rng.uniform(*np.log(scale))))
         shape = _SOLIDS[int(rng.integers(len(_SOLIDS)))]
-    radius = max(radius, 3.0)
+    radius = max(radius, 3.0) if kind != "thin" else max(radius, thickness + 2.0)
     cx = rng.uniform(-0.1, 1.1) * width
     cy = rng.uniform(-0.1, 1.1) * height
     disparity = rng.uniform(low, high)

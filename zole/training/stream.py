@@ -1,7 +1,8 @@
 """``BatchStream``: the batch of every iteration as a pure function of (seed, iteration).
 
 The stream is the concatenation of epochs; epoch e visits the dataset in the permutation drawn
-from (seed, e) (or in the dataset's own order, for ``MixedStereo`` which shuffles itself).
+from (seed, e) (or in the dataset's own order, for ``MixedStereo`` which draws its own list
+per epoch: a shuffled list of all pairs, or blocks with a fixed share of target pairs).
 Because nothing is carried from one iteration to the next, ``--resume`` continues exactly,
 and with several processes rank r takes the entries r, r + world, ... of the global batch, so
 the ranks together see the batch one process would see.

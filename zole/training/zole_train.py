@@ -1,7 +1,10 @@
 """Algorithm 1 of Zoom and Learn (Pang et al., CVPR 2018): fine-tuning on unlabelled pairs.
 
-Each iteration draws a batch from the shuffled mixed list of target-domain pairs (no ground
-truth) and synthetic pairs (ground truth). For the target pairs of the batch:
+Each iteration draws a batch from the mixed list of target-domain pairs (no ground truth) and
+synthetic pairs (ground truth), by default --target-fraction 1900 / 9900 = 0.19 of them target
+as in the paper's phone experiment, whatever the pool sizes (``zole.data.mixed.MixedStereo``;
+``--batch-mix list`` is the literal shuffled list of all pairs). For the target pairs of the
+batch:
 
 - the zoomed pseudo ground truth, eq. (1): D = (1/r) down_r(S(up_r(P); Theta(k))), computed
   with the current weights and no gradient (``zole.inference.predict_tensor(..., zoom=r)``);
@@ -18,7 +21,8 @@ same pixels; ``--graph-normalization pixel`` divides it by m and keeps eq. (4)'s
 S is the full-resolution output: predict_flow1 (half the input size) clamped by NegReLU, resized bilinearly to the
 crop size and negated (``losses.full_resolution``); no multi-scale term remains. Validation
 every 500 iterations by the PSNR of the left image synthesised from the right image and the
-predicted disparity, keeping the best model.
+predicted disparity, keeping the best model; the validation pairs are fed to the network at
+--test-scale (4/3) times their size, as the paper feeds its 768 x 768 pairs at 1024 x 1024.
 
 Modes on one code path: ``zole`` (the paper), ``zole-s`` (no graph term; it learns its own
 finer output from D), ``dispnetc-80`` (fine-tuning on the synthetic pairs only), and the
@@ -37,8 +41,9 @@ import torch
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
-from zole.config import GRAPH_NORMALIZATIONS, ZOLE_MODES, ZoleConfig
+from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, ZOLE_MODES, ZoleConfig
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
+from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
 from zole.evaluation import evaluate, model_predictor
@@ -75,14 +80,25 @@ class ZoleRun:
     preset: str = field(default="paper", metadata={"help": "paper: the published values; cpu: sized for a 2-core machine", "choices": ("paper", "cpu")})
 
 
+# 400 x 8000 / 1900: the paper's ratio of synthetic to target training pairs.
+CPU_NUM_SYNTHETIC = 1684
+
+
 def cpu_preset(run: ZoleRun) -> ZoleRun:
-    """Algorithm 1 sized for a 2-core machine and the shipped width-0.25 model: 320 x 320
-    embedded pairs (the paper: 768 x 768), 256 x 256 crops (640 x 640), batch 4 (6),
-    360 iterations (10^4) validated every 60 (500) on 24 pairs; lr, zoom, weights as published.
-    AD-Census searches 32 pixels (the embedded phone pairs' disparities stay below 24 here)."""
+    """Algorithm 1 sized for a 2-core machine and the shipped width-0.25 model. Where it
+    differs from the paper (in brackets): 320 x 320 embedded pairs (768 x 768), 256 x 256 crops
+    (640 x 640), batch 4 (6), 360 iterations (10^4) validated every 60 (500) on 24 pairs (320),
+    24 test pairs per split (320 phone, 1619 synthetic), 400 target and 1684 synthetic training
+    pairs (1900 and 8000: the same proportion, so --batch-mix list also gives 0.19), validation
+    and test pairs fed at 427 x 427 = 4/3 x 320, which the deploy net adapts to 448 x 448
+    (1024 x 1024, already a multiple of 64). As published: the batch mix (0.19 target), lr,
+    zoom, loss weights, graph. AD-Census searches 32 pixels (the embedded phone pairs'
+    disparities stay below 24 here). Of the synthetic pool a run of 360 x 4 slots draws about
+    1160 pairs, each rendered once (~0.16 s) and cached (~1 MB each)."""
     zole = dataclasses.replace(run.zole, iterations=360, batch_size=4, crop=(256, 256), val_every=60)
     return dataclasses.replace(run, zole=zole, image_size=(320, 320), num_target=400,
-                               num_synthetic=400, num_val=24, threads=1, proxy_max_disparity=32)
+                               num_synthetic=CPU_NUM_SYNTHETIC, num_val=24, threads=1,
+                               proxy_max_disparity=32)
 
 
 def resolve_run(args) -> ZoleRun:
@@ -102,6 +118,12 @@ def _check(run: ZoleRun) -> None:
                          f"got {cfg.graph_normalization!r}")
     if cfg.zoom <= 0:
         raise ValueError(f"--zoom must be > 0, got {cfg.zoom}")
+    if cfg.batch_mix not in BATCH_MIXES:
+        raise ValueError(f"--batch-mix must be one of {', '.join(BATCH_MIXES)}, got {cfg.batch_mix!r}")
+    if cfg.batch_mix == "fraction":
+        fraction_block(cfg.target_fraction)  # raises unless 0 < F < 1
+    if not cfg.test_scale > 0:
+        raise ValueError(f"--test-scale must be > 0, got {cfg.test_scale}")
     for size in cfg.crop:
         if size % 64:
             raise ValueError(f"--crop {cfg.crop[0]} {cfg.crop[1]}: DispNetC needs multiples of 64")
@@ -123,7 +145,8 @@ def _datasets(run: ZoleRun):
         if cfg.mode == "tonioni":
             target = ProxyDisparity(target, run.proxy_max_disparity)
         target = RandomCrop(InMemoryCache(target), cfg.crop, seed=run.seed + 1)
-        train, shuffle = MixedStereo(target, synthetic, seed=run.seed), False
+        fraction = cfg.target_fraction if cfg.batch_mix == "fraction" else None
+        train, shuffle = MixedStereo(target, synthetic, seed=run.seed, target_fraction=fraction), False
     val = make_dataset(run.val, "val", run.val_root, run.num_val, run.image_size, run.seed,
                        hide_ground_truth=True)
     return train, shuffle, InMemoryCache(val)
@@ -154,7 +177,7 @@ def make_step(run: ZoleRun, model, net, stream: BatchStream, dist_info):
             fine = predict_tensor(model, left[is_target], right[is_target], zoom=cfg.zoom)
             target[is_target] = fine
         model.train()
-        predictions = net(model.preprocess(left), model.preprocess(right))
+        predictions = net(model.preprocess(left, "left"), model.preprocess(right, "right"))
         pred = full_resolution(predictions[-1], left.shape[-2:])
         weight = torch.where(is_target, torch.full_like(is_target, cfg.target_weight, dtype=pred.dtype),
                              torch.full_like(is_target, cfg.synthetic_weight, dtype=pred.dtype))
@@ -217,7 +240,7 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     }
     trainer = Trainer(model, optimizer, make_step(run, model, net, stream, dist_info), run.out,
                       cfg.iterations, lambda it: cfg.solver.lr,
-                      validate=lambda: _photometric(evaluate(model_predictor(model), val)),
+                      validate=lambda: _photometric(evaluate(model_predictor(model, scale=cfg.test_scale), val)),
                       val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
                       metadata=metadata, dist_info=dist_info, progress=progress,
                       description=cfg.mode)
