@@ -1,7 +1,8 @@
 """Convert a DispNetC/DispNetS checkpoint between formats: ``convert_checkpoint.py SRC DST``.
 
 The formats follow the extensions (``zole.checkpoint.FORMATS``); all logic is in
-``zole.checkpoint.convert_checkpoint``. User errors end in one line on stderr and exit code 2.
+``zole.checkpoint.convert_checkpoint``. ``--mean B G R`` gives the mean of a legacy Caffe net
+without DataAugmentation layers. User errors end in one line on stderr and exit code 2.
 """
 import argparse
 import sys
@@ -26,9 +27,13 @@ def main(argv=None) -> int:
         epilog=_format_table(), formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("src", help="checkpoint to read")
     parser.add_argument("dst", help="checkpoint to write (replaced atomically)")
+    parser.add_argument("--mean", type=float, nargs=3, metavar=("B", "G", "R"),
+                        help="per-channel mean of both images, BGR in 0..1 (image x 1/255), "
+                             "for a Caffe net without DataAugmentation layers (a legacy V1 "
+                             "net); refused for files that carry their own")
     args = parser.parse_args(argv)
     try:
-        written = convert_checkpoint(args.src, args.dst)
+        written = convert_checkpoint(args.src, args.dst, mean=args.mean)
     except USER_ERRORS as error:
         message = " ".join(str(error).split())
         print(f"convert_checkpoint: error: {message}", file=sys.stderr)

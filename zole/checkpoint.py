@@ -3,11 +3,19 @@
 A zole checkpoint is a ``torch.save``d dict that ``torch.load(path, weights_only=True)`` reads
 (it holds only tensors, str, int, float, bool, lists and dicts)::
 
-    {"format": "zole-checkpoint", "format_version": 1,
+    {"format": "zole-checkpoint", "format_version": 2,
      "config": {"arch": "DispNetC", "width": 1.0},      # zole.models.build_model(**config)
-     "state_dict": {"conv1.weight": Tensor, ..., "mean": Tensor 1x3x1x1},
-     "mean": [b, g, r],                                 # = state_dict["mean"], 0..1 units
+     "state_dict": {"conv1.weight": Tensor, ..., "mean": Tensor 2x3x1x1},
+     "mean": [b, g, r],                                 # = state_dict["mean"][0], left image
+     "mean_right": [b, g, r],                           # = state_dict["mean"][1], right image
      "metadata": {"source", "training", "zole_version", "created", ...}}
+
+Means are in 0..1 units, BGR (Caffe's img0s_aug / img1s_aug blob 2). Version 1 (one mean, 1x3x1x1,
+for both images; no "mean_right") is still read: ``read_checkpoint`` returns it in the version 2
+layout, the one mean in both rows.
+
+Weights that are not finite (NaN, inf: a diverged training, a damaged file) are refused when any
+format is loaded (``load_any``), written (``save_any``) or exported, naming every such tensor.
 
 ``FORMATS`` maps file extensions to readers and writers (``.pt``, ``.caffemodel``,
 ``.caffemodel.h5`` / ``.h5``, ``.onnx``: ``zole.onnx``); ``load_any``/``save_any`` dispatch on
@@ -25,28 +33,35 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib import metadata as package_metadata
 from pathlib import Path
-from typing import Callable, Dict, Mapping, Optional, Tuple
+from typing import Callable, Dict, Mapping, Optional, Sequence, Tuple
 
 import torch
 
 from zole.caffe.caffemodel import encode_caffemodel, read_caffemodel
 from zole.caffe.errors import BlobMismatchError, CaffeFormatError
 from zole.caffe.hdf5 import read_caffe_hdf5, write_caffe_hdf5
-from zole.caffe.mapping import (caffe_mean_of_right_image, caffe_net_from_state_dict,
-                                format_shape, infer_config, state_dict_from_caffe)
+from zole.caffe.mapping import (caffe_net_from_state_dict, format_shape, infer_config,
+                                state_dict_from_caffe)
 from zole.caffe.net import CaffeNet
 from zole.models import build_model
 
 CHECKPOINT_FORMAT = "zole-checkpoint"
-CHECKPOINT_FORMAT_VERSION = 1
+CHECKPOINT_FORMAT_VERSION = 2
+# Versions this zole reads: 1 had one mean (state_dict["mean"] 1x3x1x1) for both images.
+_READABLE_VERSIONS = (1, 2)
 # The pretrained model shipped with the package (written by the training issue).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "zole_dispnetc.pt"
 _REQUIRED_KEYS = ("format", "format_version", "config", "state_dict", "mean", "metadata")
+_MEAN_KEYS = ("mean", "mean_right")  # top-level copies of the rows of state_dict["mean"]
 _UNSPECIFIED = "unspecified"
 
 
 class CheckpointError(ValueError):
     """A file that is not a usable zole checkpoint, or an unsupported extension."""
+
+
+class NonFiniteWeightsError(CheckpointError):
+    """Weights with NaN or inf values: they would run and write all-NaN disparities."""
 
 
 # What torch.load(weights_only=True) raised on 3000 truncated or bit-flipped checkpoints; any
@@ -55,10 +70,24 @@ _UNREADABLE_PICKLE_ERRORS = (pickle.UnpicklingError, RuntimeError, EOFError, Val
                              KeyError, IndexError, TypeError, AttributeError, OverflowError,
                              struct.error)
 # Every error a user can cause with a bad path or file; the CLI turns them into one line.
+# (All but OSError are ValueErrors, which zole.cli.run_cli prints as one line as well.)
 USER_ERRORS = (CheckpointError, CaffeFormatError, BlobMismatchError, OSError)
 
 StateDict = Dict[str, torch.Tensor]
 Loaded = Tuple[StateDict, Dict[str, object], Dict[str, object]]
+
+
+def check_finite(state_dict: Mapping[str, torch.Tensor], source) -> None:
+    """Refuse NaN / inf values, naming every tensor that has them and how many."""
+    bad = []
+    for key, tensor in state_dict.items():
+        if tensor.is_floating_point() and tensor.device.type != "meta":
+            count = int(tensor.numel() - torch.isfinite(tensor).sum())
+            if count:
+                bad.append(f"{key} contains {count} NaN/inf values (of {tensor.numel()})")
+    if bad:
+        raise NonFiniteWeightsError(f"{source}: weights that are not finite: {'; '.join(bad)} "
+                                    "(a diverged training or a damaged file?)")
 
 
 # -- atomic writing --------------------------------------------------------------------------
@@ -130,9 +159,15 @@ def _checkpoint_dict(state_dict: Mapping[str, torch.Tensor], config: Mapping[str
         "format_version": CHECKPOINT_FORMAT_VERSION,
         "config": {"arch": str(config["arch"]), "width": float(config["width"])},
         "state_dict": tensors,
-        "mean": [float(value) for value in tensors["mean"].reshape(-1).tolist()],
+        **dict(zip(_MEAN_KEYS, _mean_rows(tensors["mean"]))),
         "metadata": resolved,
     }
+
+
+def _mean_rows(mean: torch.Tensor):
+    """[left, right] as lists of 3 floats; a 3-value mean is both."""
+    rows = [[float(value) for value in row] for row in mean.reshape(-1, 3).tolist()]
+    return rows * 2 if len(rows) == 1 else rows
 
 
 def _write_pt(path: Path, state_dict: StateDict, config, metadata, extra=None) -> None:
@@ -179,7 +214,18 @@ def read_checkpoint(path) -> dict:
         raise CheckpointError(f"{path}: not a readable PyTorch checkpoint (truncated, damaged "
                               f"or another kind of file; {_unreadable_reason(error)})") from None
     _check_contents(contents, path)
+    if contents["format_version"] == 1:
+        contents = _upgrade_from_version_1(contents)
     return contents
+
+
+def _upgrade_from_version_1(contents: dict) -> dict:
+    """Version 1's one mean (1x3x1x1) becomes the mean of both images (2x3x1x1)."""
+    state_dict = dict(contents["state_dict"])
+    if "mean" in state_dict:
+        state_dict["mean"] = state_dict["mean"].reshape(1, 3, 1, 1).repeat(2, 1, 1, 1)
+    return {**contents, "format_version": CHECKPOINT_FORMAT_VERSION, "state_dict": state_dict,
+            "mean_right": list(contents["mean"])}
 
 
 def _check_contents(contents, path: Path):
@@ -194,12 +240,14 @@ def _check_contents(contents, path: Path):
         raise CheckpointError(f"{path}: not a zole checkpoint (format "
                               f"{contents.get('format')!r}, expected {CHECKPOINT_FORMAT!r})")
     version = contents.get("format_version")
-    if version != CHECKPOINT_FORMAT_VERSION:
+    if isinstance(version, bool) or version not in _READABLE_VERSIONS:
         newer = isinstance(version, int) and version > CHECKPOINT_FORMAT_VERSION
         raise CheckpointError(f"{path}: format_version {version!r}"
                               + (" was written by a newer zole" if newer else " is invalid")
-                              + f"; this zole reads version {CHECKPOINT_FORMAT_VERSION}")
-    missing = [key for key in _REQUIRED_KEYS if key not in contents]
+                              + "; this zole reads versions "
+                              + ", ".join(map(str, _READABLE_VERSIONS)))
+    required = _REQUIRED_KEYS + (("mean_right",) if version >= 2 else ())
+    missing = [key for key in required if key not in contents]
     if missing:
         raise CheckpointError(f"{path}: zole checkpoint lacks {missing}")
     config, state_dict, mean = contents["config"], contents["state_dict"], contents["mean"]
@@ -215,13 +263,18 @@ def _check_contents(contents, path: Path):
     if not isinstance(contents["metadata"], dict):
         raise CheckpointError(f"{path}: metadata is a {type(contents['metadata']).__name__}, "
                               "not a dict")
-    if (not isinstance(mean, list) or len(mean) != 3
-            or not all(isinstance(value, float) for value in mean)):
-        raise CheckpointError(f"{path}: mean {mean!r} is not a list of 3 floats")
+    rows = [contents[key] for key in _MEAN_KEYS[:1 if version == 1 else 2]]
+    for key, row in zip(_MEAN_KEYS, rows):
+        if (not isinstance(row, list) or len(row) != 3
+                or not all(isinstance(value, float) for value in row)):
+            raise CheckpointError(f"{path}: {key} {row!r} is not a list of 3 floats")
     stored = state_dict.get("mean")
-    if stored is not None and (stored.numel() != 3 or stored.reshape(-1).tolist() != mean):
-        raise CheckpointError(f"{path}: mean {mean} disagrees with state_dict['mean'] "
-                              f"{stored.reshape(-1).tolist()}")
+    # NaN equal to NaN here: a non-finite mean is refused as such by check_finite.
+    if stored is not None and (stored.numel() != 3 * len(rows) or not torch.allclose(
+            stored.reshape(-1, 3).double(), torch.tensor(rows, dtype=torch.float64), rtol=0.0,
+            atol=0.0, equal_nan=True)):
+        raise CheckpointError(f"{path}: {' and '.join(_MEAN_KEYS[:len(rows)])} {rows} disagree "
+                              f"with state_dict['mean'] {stored.reshape(-1).tolist()}")
 
 
 # -- model skeletons and state_dict checks ---------------------------------------------------
@@ -277,13 +330,13 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _load_caffe_net(net: CaffeNet, path: Path, format_name: str) -> Loaded:
+def _load_caffe_net(net: CaffeNet, path: Path, format_name: str, mean=None) -> Loaded:
     config = infer_config(net, source=str(path))
     model = _skeleton(config, path)
     expected = {key: tuple(value.shape) for key, value in model.state_dict().items()}
     layer_types = {name: layer_type for name, layer_type, _ in model.caffe_layers()}
     state_dict = state_dict_from_caffe(net, expected, layer_types=layer_types,
-                                       source=str(path), target=_describe(config))
+                                       source=str(path), target=_describe(config), mean=mean)
     digest = _sha256(path)
     metadata = {
         "source": path.name,
@@ -293,18 +346,17 @@ def _load_caffe_net(net: CaffeNet, path: Path, format_name: str) -> Loaded:
     }
     if net.name:
         metadata["caffe_net_name"] = net.name
-    right_mean = caffe_mean_of_right_image(net)
-    if right_mean is not None:
-        metadata["caffe_img1s_aug_mean"] = right_mean
+    if mean is not None:
+        metadata["mean_given"] = [float(value) for value in mean]  # --mean: not in the file
     return state_dict, config, metadata
 
 
-def _load_caffemodel(path: Path) -> Loaded:
-    return _load_caffe_net(read_caffemodel(path), path, "caffemodel")
+def _load_caffemodel(path: Path, mean=None) -> Loaded:
+    return _load_caffe_net(read_caffemodel(path), path, "caffemodel", mean)
 
 
-def _load_caffe_hdf5(path: Path) -> Loaded:
-    return _load_caffe_net(read_caffe_hdf5(path), path, "caffemodel.h5")
+def _load_caffe_hdf5(path: Path, mean=None) -> Loaded:
+    return _load_caffe_net(read_caffe_hdf5(path), path, "caffemodel.h5", mean)
 
 
 def _caffe_net(state_dict: StateDict, config) -> CaffeNet:
@@ -342,19 +394,22 @@ def _save_onnx(path: Path, state_dict: StateDict, config, metadata) -> None:
 @dataclass(frozen=True)
 class CheckpointFormat:
     """One file format: the extensions that select it, and its reader and writer (None where
-    the format is read-only or write-only)."""
+    the format is read-only or write-only). ``read(path, mean)``: ``mean`` (B, G, R) is taken
+    only by formats that may lack one (``takes_mean``: Caffe nets without DataAugmentation)."""
 
     name: str
     suffixes: Tuple[str, ...]
-    read: Optional[Callable[[Path], Loaded]]
+    read: Optional[Callable[..., Loaded]]
     write: Optional[Callable[[Path, StateDict, dict, dict], None]]
+    takes_mean: bool = False
 
 
 FORMATS = (
     CheckpointFormat("zole checkpoint", (".pt",), _load_pt, _write_pt),
-    CheckpointFormat("binary Caffe model", (".caffemodel",), _load_caffemodel, _save_caffemodel),
+    CheckpointFormat("binary Caffe model", (".caffemodel",), _load_caffemodel, _save_caffemodel,
+                     takes_mean=True),
     CheckpointFormat("Caffe HDF5 model", (".caffemodel.h5", ".h5"), _load_caffe_hdf5,
-                     _save_caffe_hdf5),
+                     _save_caffe_hdf5, takes_mean=True),
     CheckpointFormat("ONNX deploy model", (".onnx",), _load_onnx, _save_onnx),
 )
 
@@ -370,14 +425,21 @@ def format_of(path) -> CheckpointFormat:
     return max(matches, key=lambda match: match[0])[1]
 
 
-def load_any(path) -> Loaded:
+def load_any(path, mean: Optional[Sequence[float]] = None) -> Loaded:
     """``(state_dict, config, metadata)`` of a checkpoint in any format of ``FORMATS``, checked
-    against ``build_model(**config)``. For Caffe files the config is inferred from the blobs."""
+    against ``build_model(**config)`` and to be finite. For Caffe files the config is inferred
+    from the blobs; ``mean`` (B, G, R in 0..1, both images) is the mean of a Caffe net that has
+    no DataAugmentation layer (a legacy V1 net), and is refused for any other file."""
     path = Path(path)
     fmt = format_of(path)
     if fmt.read is None:
         raise CheckpointError(f"{path}: {fmt.name} files can be written, not read")
-    return fmt.read(path)
+    if mean is not None and not fmt.takes_mean:
+        raise CheckpointError(f"{path}: --mean is for Caffe models without a DataAugmentation "
+                              f"mean; a {fmt.name} carries its own")
+    state_dict, config, metadata = fmt.read(path, mean) if mean is not None else fmt.read(path)
+    check_finite(state_dict, path)
+    return state_dict, config, metadata
 
 
 def save_any(path, state_dict: StateDict, config: Mapping[str, object],
@@ -389,34 +451,36 @@ def save_any(path, state_dict: StateDict, config: Mapping[str, object],
     if fmt.write is None:
         raise CheckpointError(f"{path}: {fmt.name} files can be read, not written")
     _check_state_dict(state_dict, _skeleton(config, path), "state_dict", _describe(config))
+    check_finite(state_dict, f"state_dict for {path}")
     fmt.write(path, state_dict, dict(config), dict(metadata or {}))
     return path
 
 
-def convert_checkpoint(source, destination) -> Path:
+def convert_checkpoint(source, destination, mean: Optional[Sequence[float]] = None) -> Path:
     """Convert between any two formats of ``FORMATS``, chosen by extension. The destination is
-    checked first, so that a typo fails before a long read."""
+    checked first, so that a typo fails before a long read. ``mean``: see ``load_any``."""
     destination = Path(destination)
     destination_format = format_of(destination)
     if destination_format.write is None:
         raise CheckpointError(f"{destination}: {destination_format.name} files can be read, "
                               "not written")
     _check_directory(destination)
-    state_dict, config, metadata = load_any(source)
+    state_dict, config, metadata = load_any(source, mean)
     return save_any(destination, state_dict, config, metadata)
 
 
-def load_checkpoint(path=None, map_location="cpu") -> torch.nn.Module:
+def load_checkpoint(path=None, map_location="cpu",
+                    mean: Optional[Sequence[float]] = None) -> torch.nn.Module:
     """A ready model in eval mode from a checkpoint in any format of ``FORMATS``; with no
     ``path``, the pretrained model shipped at ``DEFAULT_CHECKPOINT``. ``map_location``: the
-    device the model ends on."""
+    device the model ends on. ``mean``: see ``load_any``."""
     if path is None:
         path = DEFAULT_CHECKPOINT
         if not path.is_file():
             raise FileNotFoundError(
                 f"no shipped checkpoint exists yet: {path} is written by the training of the "
                 "model; pass the path of a .pt, .caffemodel or .caffemodel.h5 checkpoint")
-    state_dict, config, _ = load_any(path)
+    state_dict, config, _ = load_any(path, mean)
     return _model_with_weights(config, state_dict, path).to(map_location).eval()
 
 

@@ -1,7 +1,8 @@
 """Caffe checkpoints of the real DispNetC, written here in wire format, through the converter.
 
-caffemodel (every encoding Caffe has used) -> .pt -> .caffemodel.h5 must be bit-exact, and the
-converted model must compute exactly what the model the weights came from computes.
+caffemodel (every encoding Caffe has used) -> .pt -> .caffemodel.h5 / .caffemodel must be
+bit-exact, the two images' means included, and the converted model must compute exactly what
+the model the weights came from computes. Legacy V1 nets without a mean take ``mean=``.
 """
 import hashlib
 
@@ -10,18 +11,21 @@ import numpy as np
 import pytest
 import torch
 
-from zole.caffe.caffemodel import encode_caffemodel
+from zole.caffe.caffemodel import encode_caffemodel, read_caffemodel
 from zole.caffe.errors import BlobMismatchError, CaffeFormatError
+from zole.caffe.hdf5 import read_caffe_hdf5
 from zole.caffe.net import CaffeBlob, CaffeLayer, CaffeNet
-from zole.checkpoint import convert_checkpoint, load_any, load_checkpoint, read_checkpoint
+from zole.checkpoint import (CheckpointError, NonFiniteWeightsError, convert_checkpoint,
+                             load_any, load_checkpoint, read_checkpoint)
 from zole.models import build_model
 
 INPUT_SHAPE = (1, 3, 64, 128)
 
 
 def random_model(arch: str, width: float, seed: int) -> torch.nn.Module:
-    """A model with every parameter random, deconvolution biases and mean included (a swapped
-    or dropped blob then changes the outputs)."""
+    """A model with every parameter random, deconvolution biases and means included (a swapped
+    or dropped blob then changes the outputs); the right image's mean differs from the left's
+    by more than Caffe's two estimates usually do."""
     torch.manual_seed(seed)
     model = build_model(arch, width=width)
     with torch.no_grad():
@@ -30,24 +34,27 @@ def random_model(arch: str, width: float, seed: int) -> torch.nn.Module:
                 parameter.normal_(0.0, 0.01)
         model.mean.copy_(torch.tensor([0.37, 0.41, 0.45]).reshape(1, 3, 1, 1)
                          + 0.01 * torch.rand(1, 3, 1, 1))
+        model.mean[1] += 0.05 + 0.01 * torch.rand(3, 1, 1)
     return model.eval()
 
 
-def caffe_net_of(model: torch.nn.Module, *, v1: bool = False) -> CaffeNet:
+def caffe_net_of(model: torch.nn.Module, *, v1: bool = False,
+                 augmentation: bool = True) -> CaffeNet:
     """The net a Caffe training of ``model`` would save, built here from the model contract:
-    DataAugmentation layers with three blobs, each weighted layer with [weight, bias], and
-    blob-less layers (ReLU, Correlation, Concat) in between."""
+    DataAugmentation layers with three blobs (blob 2: row 0 of the model's mean for img0s_aug,
+    row 1 for img1s_aug; none without ``augmentation``), each weighted layer with [weight,
+    bias], and blob-less layers (ReLU, Correlation, Concat) in between."""
     rng = np.random.default_rng(1)
-    mean = model.mean.detach().numpy().copy()
+    means = model.mean.detach().numpy().copy()
     # Unknown V1 enum values stand in for the fork's custom types in V1 files.
     aug_type, relu_type, corr_type = (("V1_1001", "ReLU", "V1_1002") if v1 else
                                       ("DataAugmentation", "ReLU", "Correlation1D"))
     layers = []
-    for name in ("img0s_aug", "img1s_aug"):
+    for row, name in enumerate(("img0s_aug", "img1s_aug") if augmentation else ()):
         layers.append(CaffeLayer(name, aug_type, [
             CaffeBlob(np.full((1, 1, 1, 1), 4321.0, np.float32)),
             CaffeBlob(rng.random((1, 3, 6, 10), dtype=np.float32)),
-            CaffeBlob(mean.copy())], [name[:5]], [f"{name[:4]}_aug"]))
+            CaffeBlob(means[row:row + 1].copy())], [name[:5]], [f"{name[:4]}_aug"]))
     for name, caffe_type, module in model.caffe_layers():
         layers.append(CaffeLayer(name, caffe_type, [
             CaffeBlob(module.weight.detach().numpy()), CaffeBlob(module.bias.detach().numpy())],
@@ -115,8 +122,9 @@ def test_full_dispnetc_caffemodel_to_pt_to_h5_is_exact(tmp_path, dispnetc, encod
         for name, _, module in model.caffe_layers():
             assert np.array_equal(bits(h5file[f"data/{name}/0"][()]), bits(module.weight.detach()))
             assert np.array_equal(bits(h5file[f"data/{name}/1"][()]), bits(module.bias.detach()))
-        for name in ("img0s_aug", "img1s_aug"):
-            assert np.array_equal(bits(h5file[f"data/{name}/2"][()]), bits(model.mean))
+        for row, name in enumerate(("img0s_aug", "img1s_aug")):
+            assert np.array_equal(bits(h5file[f"data/{name}/2"][()]),
+                                  bits(model.mean[row:row + 1]))
             assert h5file[f"data/{name}/0"].shape == (1, 1, 1, 1)
             assert h5file[f"data/{name}/1"].shape[:2] == (1, 3)
 
@@ -193,3 +201,128 @@ def test_truncated_caffemodel_is_refused(tmp_path, small_net):
     with pytest.raises(CaffeFormatError, match="truncated") as info:
         load_any(path)
     assert str(path) in str(info.value)
+
+
+# -- two means: each image's own, through every format -----------------------------------------
+def _loaded_blobs(net: CaffeNet):
+    """Every blob the converter reads: [weight, bias] of each weighted layer, blob 2 of each
+    DataAugmentation layer, by layer name."""
+    return {layer.name: ([layer.blobs[2]] if layer.name.endswith("s_aug") else layer.blobs)
+            for layer in net.layers if layer.blobs}
+
+
+def test_two_different_means_survive_pt_caffemodel_and_h5_bit_exactly(tmp_path):
+    model = random_model("DispNetC", 0.25, seed=6)
+    assert (model.mean[1] - model.mean[0]).abs().min() > 0.04  # refused before: 0.01 at most
+    source_net = caffe_net_of(model)
+    source = tmp_path / "two_means.caffemodel"
+    source.write_bytes(encode_caffemodel(source_net))
+    pt = convert_checkpoint(source, tmp_path / "two_means.pt")
+    contents = read_checkpoint(pt)
+    assert contents["mean"] == model.mean[0].reshape(-1).tolist()
+    assert contents["mean_right"] == model.mean[1].reshape(-1).tolist()
+    expected = _loaded_blobs(source_net)
+    for written in (convert_checkpoint(pt, tmp_path / "back.caffemodel"),
+                    convert_checkpoint(pt, tmp_path / "back.caffemodel.h5")):
+        net = (read_caffemodel if written.suffix == ".caffemodel" else read_caffe_hdf5)(written)
+        got = _loaded_blobs(net)
+        assert set(got) == set(expected), written
+        for name, blobs in expected.items():
+            assert len(got[name]) == len(blobs), name
+            for mine, theirs in zip(got[name], blobs):
+                assert mine.shape == theirs.shape and np.array_equal(
+                    bits(mine.data), bits(theirs.data)), (written.name, name)
+    # The model subtracts each image's mean from that image.
+    converted = load_checkpoint(pt)
+    image = torch.rand(1, 3, 64, 64) * 255
+    assert torch.equal(converted.preprocess(image, "left"), image * (1 / 255) - model.mean[0:1])
+    assert torch.equal(converted.preprocess(image, "right"), image * (1 / 255) - model.mean[1:2])
+
+
+def test_a_single_mean_pt_of_format_version_1_loads_with_that_mean_for_both(tmp_path):
+    model = random_model("DispNetC", 0.125, seed=7)
+    state_dict = model.state_dict()
+    state_dict["mean"] = state_dict["mean"][:1].clone()
+    old = {"format": "zole-checkpoint", "format_version": 1,
+           "config": {"arch": "DispNetC", "width": 0.125}, "state_dict": state_dict,
+           "mean": state_dict["mean"].reshape(-1).tolist(), "metadata": {"source": "v1"}}
+    torch.save(old, tmp_path / "v1.pt")
+    contents = read_checkpoint(tmp_path / "v1.pt")
+    assert contents["mean_right"] == contents["mean"] == old["mean"]
+    loaded = load_checkpoint(tmp_path / "v1.pt")
+    assert torch.equal(loaded.mean, state_dict["mean"].expand(2, 3, 1, 1))
+    # and a bare single-mean state_dict loads into a model as well
+    fresh = build_model("DispNetC", 0.125)
+    fresh.load_state_dict(state_dict)
+    assert torch.equal(fresh.mean, loaded.mean)
+
+
+# -- legacy V1 nets without DataAugmentation: --mean ------------------------------------------
+def test_legacy_v1_net_without_a_mean_converts_with_a_given_mean(tmp_path):
+    model = random_model("DispNetC", 0.125, seed=8)
+    source = tmp_path / "legacy.caffemodel"
+    source.write_bytes(encode_caffemodel(caffe_net_of(model, v1=True, augmentation=False),
+                                         v1=True))
+    assert read_caffemodel(source).v1
+    with pytest.raises(BlobMismatchError) as info:
+        convert_checkpoint(source, tmp_path / "legacy.pt")
+    assert str(info.value) == (f"{source} has no DataAugmentation mean (a legacy V1 net?); "
+                               "pass --mean B G R (per-channel mean of both images, BGR, 0..1)")
+    assert not (tmp_path / "legacy.pt").exists()
+    pt = convert_checkpoint(source, tmp_path / "legacy.pt", mean=(0.375, 0.4375, 0.5))
+    contents = read_checkpoint(pt)
+    assert contents["mean"] == contents["mean_right"] == [0.375, 0.4375, 0.5]
+    assert contents["metadata"]["mean_given"] == [0.375, 0.4375, 0.5]
+    for key, tensor in model.state_dict().items():
+        if key != "mean":
+            assert np.array_equal(bits(contents["state_dict"][key]), bits(tensor)), key
+    # --mean is for files without one
+    with pytest.raises(CheckpointError, match="--mean is for Caffe models without"):
+        convert_checkpoint(pt, tmp_path / "again.pt", mean=(0.4, 0.4, 0.4))
+    with pytest.raises(BlobMismatchError, match="drop --mean"):
+        convert_checkpoint(convert_checkpoint(pt, tmp_path / "with_mean.caffemodel"),
+                           tmp_path / "again.pt", mean=(0.4, 0.4, 0.4))
+
+
+# -- weights that are not finite --------------------------------------------------------------
+@pytest.mark.parametrize("suffix", [".caffemodel", ".caffemodel.h5", ".pt"])
+def test_non_finite_weights_are_refused_at_load_and_convert(tmp_path, suffix):
+    model = random_model("DispNetC", 0.125, seed=9)
+    net = caffe_net_of(model)
+    weight = net.layer("conv3_1").blobs[0].data.copy()
+    weight.reshape(-1)[:12] = [np.nan] * 7 + [np.inf] * 3 + [-np.inf] * 2
+    net.layer("conv3_1").blobs[0].data = weight
+    net.layer("img1s_aug").blobs[2].data = np.full((1, 3, 1, 1), np.nan, np.float32)
+    caffemodel = tmp_path / "nan.caffemodel"
+    caffemodel.write_bytes(encode_caffemodel(net))
+    if suffix == ".caffemodel":
+        path = caffemodel
+    else:  # written around the checks, as a damaged file or another tool would
+        path = _write_unchecked(net, model, tmp_path / f"nan{suffix}")
+    for load in (load_any, load_checkpoint,
+                 lambda p: convert_checkpoint(p, tmp_path / "out.pt"),
+                 lambda p: convert_checkpoint(p, tmp_path / "out.onnx")):
+        with pytest.raises(NonFiniteWeightsError) as info:
+            load(path)
+        message = str(info.value)
+        assert "\n" not in message and str(path) in message
+        assert "conv3_1.weight contains 12 NaN/inf values" in message
+        assert "mean contains 3 NaN/inf values" in message
+    assert not (tmp_path / "out.pt").exists() and not (tmp_path / "out.onnx").exists()
+
+
+def _write_unchecked(net: CaffeNet, model, path):
+    """``net``'s weights in ``path``'s format, without the writers' finiteness check."""
+    from zole.caffe.hdf5 import write_caffe_hdf5
+    from zole.checkpoint import _checkpoint_dict
+    if path.name.endswith(".h5"):
+        write_caffe_hdf5(path, net)
+        return path
+    state_dict = {f"{layer.name}.{param}": torch.from_numpy(layer.blobs[index].data.copy())
+                  for layer in net.layers if not layer.name.endswith("s_aug")
+                  for index, param in enumerate(("weight", "bias")) if layer.blobs}
+    state_dict["mean"] = torch.from_numpy(np.concatenate(
+        [net.layer(name).blobs[2].data for name in ("img0s_aug", "img1s_aug")]))
+    torch.save(_checkpoint_dict(state_dict, {"arch": model.arch, "width": model.width}, {}),
+               path)
+    return path

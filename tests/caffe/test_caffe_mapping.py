@@ -4,17 +4,20 @@ import pytest
 import torch
 
 from zole.caffe.errors import BlobMismatchError
-from zole.caffe.mapping import (ITERATION_COUNT, MEAN_AGREEMENT_ATOL, PER_PIXEL_MEAN_HW,
-                                caffe_net_from_state_dict, infer_config, state_dict_from_caffe)
+from zole.caffe.mapping import (ITERATION_COUNT, PER_PIXEL_MEAN_HW, caffe_net_from_state_dict,
+                                infer_config, state_dict_from_caffe)
 from zole.caffe.net import CaffeBlob, CaffeLayer, CaffeNet
 
 RNG = np.random.default_rng(11)
 MEAN = np.array([0.41, 0.43, 0.40], dtype=np.float32).reshape(1, 3, 1, 1)
+# Caffe estimates img1s_aug's mean over other images than img0s_aug's: a little different.
+MEAN_RIGHT = np.array([0.38, 0.44, 0.47], dtype=np.float32).reshape(1, 3, 1, 1)
+MEANS = np.concatenate([MEAN, MEAN_RIGHT])
 EXPECTED = {
     "conv1.weight": (4, 3, 3, 3), "conv1.bias": (4,),
     "conv_redir.weight": (2, 4, 1, 1), "conv_redir.bias": (2,),
     "deconv1.weight": (2, 1, 4, 4), "deconv1.bias": (1,),
-    "mean": (1, 3, 1, 1),
+    "mean": (2, 3, 1, 1),
 }
 TYPES = {"conv1": "Convolution", "conv_redir": "Convolution", "deconv1": "Deconvolution"}
 
@@ -33,7 +36,7 @@ def _mean_layer(name, mean=MEAN):
 def _net(**replace) -> CaffeNet:
     layers = {
         "img0s_aug": _mean_layer("img0s_aug"),
-        "img1s_aug": _mean_layer("img1s_aug"),
+        "img1s_aug": _mean_layer("img1s_aug", MEAN_RIGHT),
         "conv1": CaffeLayer("conv1", "Convolution", [_blob((4, 3, 3, 3)), _blob((4,))]),
         "ReLU1": CaffeLayer("ReLU1", "ReLU"),
         "conv_redir": CaffeLayer("conv_redir", "Convolution", [_blob((2, 4, 1, 1)), _blob((2,))]),
@@ -52,7 +55,7 @@ def test_blobs_map_by_name():
         assert tensor.dtype == torch.float32 and tuple(tensor.shape) == EXPECTED[key]
     assert np.array_equal(state_dict["conv1.weight"].numpy(), net.layer("conv1").blobs[0].data)
     assert np.array_equal(state_dict["deconv1.bias"].numpy(), net.layer("deconv1").blobs[1].data)
-    assert torch.equal(state_dict["mean"], torch.from_numpy(MEAN))
+    assert torch.equal(state_dict["mean"], torch.from_numpy(MEANS))  # left, right
 
 
 def test_double_blobs_become_float32():
@@ -128,14 +131,51 @@ def test_mean_layer_without_blob_2_is_refused():
         state_dict_from_caffe(_net(img0s_aug=layer), EXPECTED)
 
 
-def test_right_mean_may_be_absent_or_close_but_not_different():
-    state_dict_from_caffe(_net(img1s_aug=None), EXPECTED)
-    close = MEAN + np.float32(MEAN_AGREEMENT_ATOL / 2)
-    state_dict = state_dict_from_caffe(_net(img1s_aug=_mean_layer("img1s_aug", close)), EXPECTED)
-    assert torch.equal(state_dict["mean"], torch.from_numpy(MEAN))  # img0s_aug's is used
-    far = MEAN + np.float32(2 * MEAN_AGREEMENT_ATOL)
-    with pytest.raises(BlobMismatchError, match="img1s_aug mean .* disagrees with img0s_aug"):
-        state_dict_from_caffe(_net(img1s_aug=_mean_layer("img1s_aug", far)), EXPECTED)
+def test_each_image_keeps_its_own_mean():
+    far = MEAN + np.float32(0.2)  # refused before there were two means (0.01 apart at most)
+    state_dict = state_dict_from_caffe(_net(img1s_aug=_mean_layer("img1s_aug", far)), EXPECTED)
+    assert np.array_equal(state_dict["mean"].numpy(), np.concatenate([MEAN, far]))
+    # A net with img0s_aug only: its mean is both images'.
+    state_dict = state_dict_from_caffe(_net(img1s_aug=None), EXPECTED)
+    assert np.array_equal(state_dict["mean"].numpy(), np.concatenate([MEAN, MEAN]))
+
+
+def test_right_mean_alone_is_refused():
+    with pytest.raises(BlobMismatchError, match="missing: img0s_aug .*mean of the left image"):
+        state_dict_from_caffe(_net(img0s_aug=None), EXPECTED)
+
+
+def test_a_net_without_data_augmentation_needs_a_given_mean():
+    legacy = _net(img0s_aug=None, img1s_aug=None)
+    with pytest.raises(BlobMismatchError) as info:
+        state_dict_from_caffe(legacy, EXPECTED, source="old.caffemodel")
+    assert str(info.value).startswith("old.caffemodel has no DataAugmentation mean (a legacy V1 "
+                                      "net?); pass --mean B G R")
+    state_dict = state_dict_from_caffe(legacy, EXPECTED, mean=(0.25, 0.5, 0.75))
+    assert state_dict["mean"].shape == (2, 3, 1, 1)
+    assert state_dict["mean"].reshape(2, 3).tolist() == [[0.25, 0.5, 0.75]] * 2
+    # With other problems too, the hint joins the one message that names them all.
+    legacy.layer("conv1").blobs.pop()
+    with pytest.raises(BlobMismatchError, match=r"conv1 blob 1 \(bias\) 4.*img0s_aug \(old."
+                                                r"caffemodel has no DataAugmentation mean"):
+        state_dict_from_caffe(legacy, EXPECTED, source="old.caffemodel")
+
+
+@pytest.mark.parametrize("mean, message", [
+    ((104.0, 117.0, 123.0), "outside 0..1; .*divide 0..255 values by 255"),
+    ((0.1, 0.2), "3 finite numbers"),
+    ((0.1, float("nan"), 0.3), "3 finite numbers"),
+    (("a", "b", "c"), "3 numbers B G R"),
+])
+def test_a_given_mean_must_be_three_values_in_0_to_1(mean, message):
+    with pytest.raises(BlobMismatchError, match=message):
+        state_dict_from_caffe(_net(img0s_aug=None, img1s_aug=None), EXPECTED, mean=mean)
+
+
+def test_a_given_mean_is_refused_when_the_net_has_its_own():
+    with pytest.raises(BlobMismatchError, match=r"has its own DataAugmentation mean \(img0s_aug, "
+                                                r"img1s_aug blob 2\); drop --mean"):
+        state_dict_from_caffe(_net(), EXPECTED, mean=(0.4, 0.4, 0.4))
 
 
 def test_mean_of_the_wrong_shape_is_refused():
@@ -163,12 +203,12 @@ def test_caffe_net_from_state_dict_has_the_deploy_layout():
     net = caffe_net_from_state_dict(state_dict, order, name="TinyNet")
     assert [(layer.name, layer.type) for layer in net.layers] == \
         [("img0s_aug", "DataAugmentation"), ("img1s_aug", "DataAugmentation")] + order
-    for name in ("img0s_aug", "img1s_aug"):
+    for name, mean in (("img0s_aug", MEAN), ("img1s_aug", MEAN_RIGHT)):
         counter, per_pixel, per_channel = net.layer(name).blobs
         assert counter.shape == (1, 1, 1, 1) and counter.data.item() == ITERATION_COUNT
         assert per_pixel.shape == (1, 3) + PER_PIXEL_MEAN_HW
-        assert np.array_equal(per_pixel.data, np.broadcast_to(MEAN, per_pixel.shape))
-        assert np.array_equal(per_channel.data, MEAN)
+        assert np.array_equal(per_pixel.data, np.broadcast_to(mean, per_pixel.shape))
+        assert np.array_equal(per_channel.data, mean)
     assert np.array_equal(net.layer("deconv1").blobs[0].data, state_dict["deconv1.weight"].numpy())
     # And back: the written layout maps to the same state_dict.
     again = state_dict_from_caffe(net, EXPECTED, layer_types=TYPES)
@@ -181,6 +221,20 @@ def test_caffe_net_from_state_dict_refuses_other_keys():
     with pytest.raises(BlobMismatchError, match=r"missing \['conv9.bias', 'conv9.weight'\], "
                                                 r"extra \['deconv1.bias', 'deconv1.weight'\]"):
         caffe_net_from_state_dict(state_dict, layers)
+
+
+def test_caffe_net_from_state_dict_writes_one_mean_to_both_layers():
+    state_dict = {**state_dict_from_caffe(_net(), EXPECTED), "mean": torch.from_numpy(MEAN)}
+    net = caffe_net_from_state_dict(state_dict, [("conv1", "Convolution"),
+                                                 ("conv_redir", "Convolution"),
+                                                 ("deconv1", "Deconvolution")])
+    for name in ("img0s_aug", "img1s_aug"):
+        assert np.array_equal(net.layer(name).blobs[2].data, MEAN)
+    state_dict["mean"] = torch.zeros(4, 3, 1, 1)
+    with pytest.raises(BlobMismatchError, match="mean has shape 4x3x1x1"):
+        caffe_net_from_state_dict(state_dict, [("conv1", "Convolution"),
+                                               ("conv_redir", "Convolution"),
+                                               ("deconv1", "Deconvolution")])
 
 
 @pytest.mark.parametrize("conv1_shape, has_redir, config", [

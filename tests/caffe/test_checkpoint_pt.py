@@ -8,8 +8,8 @@ import pytest
 import torch
 
 import zole.checkpoint as checkpoint
-from zole.checkpoint import (CHECKPOINT_FORMAT, CheckpointError, load_any, load_checkpoint,
-                             read_checkpoint, save_any, save_checkpoint)
+from zole.checkpoint import (CHECKPOINT_FORMAT, CheckpointError, NonFiniteWeightsError, load_any,
+                             load_checkpoint, read_checkpoint, save_any, save_checkpoint)
 from zole.models import build_model
 
 WIDTH = 0.125
@@ -20,7 +20,7 @@ def model():
     torch.manual_seed(0)
     net = build_model("DispNetC", width=WIDTH)
     with torch.no_grad():
-        net.mean.copy_(torch.tensor([0.31, 0.42, 0.53]).reshape(1, 3, 1, 1))
+        net.mean.copy_(torch.tensor([[0.31, 0.42, 0.53], [0.33, 0.41, 0.56]]).reshape(2, 3, 1, 1))
     return net.eval()
 
 
@@ -37,10 +37,11 @@ def test_contents_and_weights_only_loading(tmp_path, model):
         "source": "test", "training": "none", "crop": (384, 768), "lr": np.float64(5e-5)})
     contents = torch.load(path, weights_only=True)
     assert _only_plain_types(contents)
-    assert contents["format"] == CHECKPOINT_FORMAT and contents["format_version"] == 1
+    assert contents["format"] == CHECKPOINT_FORMAT and contents["format_version"] == 2
     assert contents["config"] == {"arch": "DispNetC", "width": WIDTH}
     assert contents["mean"] == pytest.approx([0.31, 0.42, 0.53], abs=1e-7)
-    assert contents["mean"] == model.mean.reshape(-1).tolist()
+    assert contents["mean_right"] == pytest.approx([0.33, 0.41, 0.56], abs=1e-7)
+    assert [contents["mean"], contents["mean_right"]] == model.mean.reshape(2, 3).tolist()
     metadata = contents["metadata"]
     assert (metadata["source"], metadata["training"], metadata["crop"]) == ("test", "none",
                                                                             [384, 768])
@@ -135,12 +136,16 @@ def _valid_contents(model):
 @pytest.mark.parametrize("edit, message", [
     (lambda c: c["state_dict"], "bare state_dict"),
     (lambda c: {**c, "format": "other"}, "not a zole checkpoint"),
-    (lambda c: {**c, "format_version": 2}, "format_version 2 was written by a newer zole"),
+    (lambda c: {**c, "format_version": 3}, "format_version 3 was written by a newer zole"),
     (lambda c: {k: v for k, v in c.items() if k != "metadata"}, r"lacks \['metadata'\]"),
-    (lambda c: {**c, "mean": [0.0, 0.0, 0.0]}, "disagrees with state_dict"),
+    (lambda c: {k: v for k, v in c.items() if k != "mean_right"}, r"lacks \['mean_right'\]"),
+    (lambda c: {**c, "mean": [0.0, 0.0, 0.0]}, "disagree with state_dict"),
+    (lambda c: {**c, "mean_right": c["mean"]}, "disagree with state_dict"),
+    (lambda c: {**c, "format_version": 1}, "disagree with state_dict"),  # v1: one mean
     (lambda c: {**c, "config": {"arch": "DispNetC"}}, "number 'width'"),
     (lambda c: [1, 2], "holds a list"),
-], ids=["bare", "format", "version", "missing-key", "mean", "config", "list"])
+], ids=["bare", "format", "version", "missing-key", "missing-right-mean", "mean", "right-mean",
+        "version-1-with-two-means", "config", "list"])
 def test_other_pytorch_files_are_refused(tmp_path, model, edit, message):
     with pytest.raises(CheckpointError, match=message):
         read_checkpoint(_saved(tmp_path, edit(_valid_contents(model))))
@@ -183,6 +188,24 @@ def test_save_any_refuses_a_state_dict_of_another_model(tmp_path, model):
     del state_dict["conv2.bias"]
     with pytest.raises(CheckpointError, match="1 missing: conv2.bias"):
         save_any(tmp_path / "m.pt", state_dict, {"arch": "DispNetC", "width": WIDTH})
+
+
+def test_non_finite_weights_are_refused_at_load_and_save(tmp_path, model):
+    broken = build_model("DispNetC", width=WIDTH)
+    broken.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        broken.conv3_1.weight.view(-1)[:12] = float("nan")
+        broken.deconv2.bias[0] = float("inf")
+    path = save_checkpoint(tmp_path / "nan.pt", broken)  # what a diverged training writes
+    for load in (load_any, load_checkpoint):
+        with pytest.raises(NonFiniteWeightsError, match=r"conv3_1.weight contains 12 NaN/inf "
+                                                        r"values .*; deconv2.bias contains 1 "):
+            load(path)
+    with pytest.raises(NonFiniteWeightsError, match="conv3_1.weight contains 12"):
+        save_any(tmp_path / "out.caffemodel", broken.state_dict(),
+                 {"arch": "DispNetC", "width": WIDTH})
+    assert not (tmp_path / "out.caffemodel").exists()
+    assert issubclass(NonFiniteWeightsError, CheckpointError)  # one line, exit 2 in the tools
 
 
 def test_no_path_means_the_shipped_checkpoint(tmp_path, model, monkeypatch):

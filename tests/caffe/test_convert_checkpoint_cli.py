@@ -5,11 +5,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from zole.caffe.caffemodel import encode_caffemodel
-from zole.caffe.mapping import caffe_net_from_state_dict
+from zole.caffe.mapping import MEAN_LAYERS, caffe_net_from_state_dict
+from zole.caffe.net import CaffeNet
 from zole.checkpoint import read_checkpoint
 from zole.models import build_model
 
@@ -75,6 +77,41 @@ def test_other_user_errors(tmp_path, capsys, main, make_args, message):
     assert not (tmp_path / "out.pt").exists()
 
 
+def _small_net():
+    torch.manual_seed(1)
+    model = build_model("DispNetC", width=0.125)
+    layers = [(name, caffe_type) for name, caffe_type, _ in model.caffe_layers()]
+    return model, caffe_net_from_state_dict(model.state_dict(), layers, per_pixel_mean_hw=(1, 1))
+
+
+def test_legacy_v1_net_needs_and_takes_mean(tmp_path, capsys, main):
+    model, net = _small_net()
+    legacy = CaffeNet(name="DispNetCorr1D", v1=True,
+                      layers=[layer for layer in net.layers if layer.name not in MEAN_LAYERS])
+    source = tmp_path / "legacy.caffemodel"
+    source.write_bytes(encode_caffemodel(legacy))
+    assert main([str(source), str(tmp_path / "out.pt")]) == 2
+    _assert_one_error_line(capsys.readouterr().err, f"{source} has no DataAugmentation mean (a "
+                                                    "legacy V1 net?); pass --mean B G R")
+    assert main([str(source), str(tmp_path / "out.pt"), "--mean", "104", "117", "123"]) == 2
+    _assert_one_error_line(capsys.readouterr().err, "outside 0..1")
+    assert main([str(source), str(tmp_path / "out.pt"), "--mean", "0.25", "0.5", "0.75"]) == 0
+    contents = read_checkpoint(tmp_path / "out.pt")
+    assert contents["mean"] == contents["mean_right"] == [0.25, 0.5, 0.75]
+    assert torch.equal(contents["state_dict"]["conv2.weight"], model.conv2.weight)
+
+
+def test_non_finite_weights_end_in_one_line(tmp_path, capsys, main):
+    _, net = _small_net()
+    weight = net.layer("conv3_1").blobs[0].data.copy()
+    weight.reshape(-1)[:12] = np.nan
+    net.layer("conv3_1").blobs[0].data = weight
+    (tmp_path / "nan.caffemodel").write_bytes(encode_caffemodel(net))
+    assert main([str(tmp_path / "nan.caffemodel"), str(tmp_path / "out.pt")]) == 2
+    _assert_one_error_line(capsys.readouterr().err, "conv3_1.weight contains 12 NaN/inf values")
+    assert not (tmp_path / "out.pt").exists()
+
+
 def test_help_lists_the_formats(capsys, main):
     with pytest.raises(SystemExit) as info:
         main(["--help"])
@@ -82,3 +119,4 @@ def test_help_lists_the_formats(capsys, main):
     help_text = capsys.readouterr().out
     for suffix in (".pt", ".caffemodel", ".caffemodel.h5", ".h5"):
         assert suffix in help_text
+    assert "--mean B G R" in help_text

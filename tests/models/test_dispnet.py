@@ -280,23 +280,50 @@ def test_shared_weights_for_both_views():
 # -- mean and preprocessing -------------------------------------------------------------------
 def test_mean_buffer_and_preprocess():
     model = DispNetC(SMALL)
-    assert model.mean.shape == (1, 3, 1, 1) and model.mean.dtype == torch.float32
+    assert model.mean.shape == (2, 3, 1, 1) and model.mean.dtype == torch.float32
     assert "mean" in model.state_dict() and "mean" not in dict(model.named_parameters())
-    model.mean.copy_(torch.tensor([0.1, 0.2, 0.3]).reshape(1, 3, 1, 1))
+    model.mean.copy_(torch.tensor([0.1, 0.2, 0.3]).reshape(1, 3, 1, 1))  # one value: both views
+    assert torch.equal(model.mean[0], model.mean[1])
     bgr = torch.full((2, 3, 4, 5), 255.0)
     bgr[:, 1] = 51.0
-    out = model.preprocess(bgr)
-    assert torch.allclose(out[:, 0], torch.full((2, 4, 5), 0.9))
-    assert torch.allclose(out[:, 1], torch.full((2, 4, 5), 0.0), atol=1e-7)
-    assert torch.allclose(out[:, 2], torch.full((2, 4, 5), 0.7))
-    # The mean travels with the state_dict (what the checkpoint code loads from img0s_aug).
+    for out in (model.preprocess(bgr), model.preprocess(bgr, "left"),
+                model.preprocess(bgr, "right")):
+        assert torch.allclose(out[:, 0], torch.full((2, 4, 5), 0.9))
+        assert torch.allclose(out[:, 1], torch.full((2, 4, 5), 0.0), atol=1e-7)
+        assert torch.allclose(out[:, 2], torch.full((2, 4, 5), 0.7))
+    # The means travel with the state_dict (what the checkpoint code loads from img0s_aug and
+    # img1s_aug).
     other = DispNetC(SMALL)
     other.load_state_dict(model.state_dict())
     assert torch.equal(other.mean, model.mean)
     with pytest.raises(ValueError, match="B x 3 x H x W"):
-        preprocess(torch.zeros(3, 4, 5), model.mean)
+        preprocess(torch.zeros(3, 4, 5), model.mean[0])
     with pytest.raises(ValueError, match="floating point"):
         model.preprocess(torch.zeros(1, 3, 4, 5, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="view must be one of"):
+        model.preprocess(bgr, "img0")
+    # Both rows at once would broadcast over a batch of two: refused.
+    with pytest.raises(ValueError, match=r"one view's mean \(3 values\), got shape \(2, 3, 1, 1\)"):
+        preprocess(bgr, model.mean)
+
+
+def test_each_view_has_its_own_mean():
+    model = DispNetC(SMALL)
+    model.mean.copy_(torch.tensor([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]).reshape(2, 3, 1, 1))
+    bgr = torch.rand(1, 3, 4, 5) * 255
+    assert torch.allclose(model.preprocess(bgr, "left"),
+                          bgr / 255 - torch.tensor([0.1, 0.2, 0.3]).reshape(1, 3, 1, 1), atol=1e-6)
+    assert torch.allclose(model.preprocess(bgr, "right"),
+                          bgr / 255 - torch.tensor([0.4, 0.5, 0.6]).reshape(1, 3, 1, 1), atol=1e-6)
+    # Which mean is meant cannot be guessed once they differ.
+    with pytest.raises(ValueError, match=r"two different means .* preprocess\(image, 'left'\)"):
+        model.preprocess(bgr)
+    # A state_dict of one mean (before there were two) loads as that mean for both views.
+    old = dict(model.state_dict())
+    old["mean"] = torch.tensor([0.7, 0.8, 0.9]).reshape(1, 3, 1, 1)
+    model.load_state_dict(old)
+    assert torch.equal(model.mean, old["mean"].expand(2, 3, 1, 1))
+    assert old["mean"].shape == (1, 3, 1, 1)  # the caller's dict is not changed
 
 
 def test_compute_channel_mean_weights_every_pixel_equally():

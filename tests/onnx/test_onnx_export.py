@@ -1,6 +1,9 @@
 """zole.onnx.export: the deploy pipeline in onnxruntime against zole.inference.predict, at sizes
-other than the traced one (and not multiples of 64), the graph it writes and its metadata."""
+other than the traced one (and not multiples of 64), each image normalised with its own mean,
+the graph it writes and its metadata, and the refusal of weights that are not finite."""
 import json
+import runpy
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -9,16 +12,20 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
-from zole.inference import predict
+from zole.checkpoint import (DEFAULT_CHECKPOINT, NonFiniteWeightsError, load_checkpoint,
+                             save_checkpoint)
+from zole.cli import run_cli
+from zole.inference import adapted_size, predict, predict_tensor, resample
 from zole.models import build_model
-from zole.onnx.export import TRACE_SIZE, export_network, export_onnx
+from zole.onnx.export import (META_MEAN_RIGHT, TRACE_SIZE, export_checkpoint, export_network,
+                              export_onnx)
 from zole.onnx.pipeline import RESIZE_ATTRIBUTES
 from zole.onnx_runtime import (DEPLOY_INPUTS, DEPLOY_OUTPUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH,
                                META_GRAPH, META_MEAN, META_PROVENANCE, META_WIDTH, RAW_INPUTS,
                                StereoSession)
 
 TOLERANCE_PX = 1e-3  # max |onnxruntime - PyTorch| disparity
+EXPORT_TOOL = Path(__file__).resolve().parents[2] / "tools" / "export_onnx.py"
 
 
 def realistic_model(arch="DispNetC", width=0.25, seed=0, peak=25.0):
@@ -64,7 +71,9 @@ def test_deploy_pipeline_matches_pytorch(exported, size):
     model, _, session = exported
     assert size != TRACE_SIZE
     left, right = stereo_pair(*size, seed=size[1])
-    expected = predict(model, left, right)
+    # predict_tensor: the pipeline at any size (predict refuses pairs under 64 px per side)
+    expected = predict_tensor(model, *(torch.from_numpy(image).permute(2, 0, 1)[None].float()
+                                       for image in (left, right)))[0, 0].numpy()
     got = session.run(left, right)
     assert got.shape == size and got.dtype == np.float32
     assert np.abs(expected).max() > 5.0  # non-trivial disparities
@@ -105,8 +114,55 @@ def test_graph_is_standard_onnx_with_metadata(exported):
     props = {prop.key: prop.value for prop in proto.metadata_props}
     assert props[META_GRAPH] == GRAPH_DEPLOY and props[META_ARCH] == "DispNetC"
     assert json.loads(props[META_WIDTH]) == 0.25
-    assert json.loads(props[META_MEAN]) == model.mean.reshape(-1).tolist()
+    assert json.loads(props[META_MEAN]) == model.mean[0].reshape(-1).tolist()
+    assert json.loads(props[META_MEAN_RIGHT]) == model.mean[1].reshape(-1).tolist()
     assert json.loads(props[META_PROVENANCE]) == {"source": "test", "training": "none"}
+
+
+def _deploy_with_views(model, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """zole.inference's deploy computation, each image preprocessed with its own mean."""
+    height, width = left.shape[:2]
+    adapted = adapted_size(height, width)
+    views = [resample(model.preprocess(torch.from_numpy(image).permute(2, 0, 1)[None].float(),
+                                       view), adapted)
+             for image, view in ((left, "left"), (right, "right"))]
+    with torch.no_grad():
+        flow = model(*views)
+    return (resample(flow, (height, width)) * (-(width / adapted[1])))[0, 0].numpy()
+
+
+def test_each_image_is_normalised_with_its_own_mean(tmp_path):
+    model = realistic_model(width=0.125, seed=10)
+    with torch.no_grad():
+        model.mean[1] = torch.tensor([0.30, 0.52, 0.39]).reshape(3, 1, 1)  # left: .41 .45 .48
+    session = StereoSession(export_onnx(model, tmp_path / "two_means.onnx"), threads=1)
+    left, right = stereo_pair(70, 100, seed=11)
+    expected = _deploy_with_views(model, left, right)
+    got = session.run(left, right)
+    assert np.abs(got - expected).max() < TOLERANCE_PX
+    # The means matter: swapping them, or one mean for both, changes the result.
+    with torch.no_grad():
+        model.mean.copy_(model.mean.flip(0))
+    assert np.abs(got - _deploy_with_views(model, left, right)).max() > 100 * TOLERANCE_PX
+
+
+def test_non_finite_weights_are_not_exported(tmp_path, capsys):
+    model = build_model("DispNetC", width=0.125)
+    with torch.no_grad():
+        model.conv3_1.weight.view(-1)[:12] = float("nan")
+    with pytest.raises(NonFiniteWeightsError, match="conv3_1.weight contains 12 NaN/inf values"):
+        export_onnx(model, tmp_path / "nan.onnx")
+    checkpoint = save_checkpoint(tmp_path / "nan.pt", model)
+    with pytest.raises(NonFiniteWeightsError, match="conv3_1.weight contains 12 NaN/inf values"):
+        export_checkpoint(tmp_path / "nan.onnx", checkpoint)
+    # tools/export_onnx.py: one line, exit code 2
+    main = runpy.run_path(str(EXPORT_TOOL), run_name="export_onnx")["main"]
+    with pytest.raises(SystemExit) as info:
+        run_cli(main, ["--checkpoint", str(checkpoint), "--output", str(tmp_path / "nan.onnx")])
+    assert info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "conv3_1.weight contains 12 NaN/inf values" in lines[0], lines
+    assert not (tmp_path / "nan.onnx").exists()
 
 
 def test_raw_network_matches_the_forward(tmp_path):

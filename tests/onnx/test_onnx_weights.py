@@ -12,7 +12,7 @@ from onnx import helper, numpy_helper
 from zole.checkpoint import (CheckpointError, convert_checkpoint, load_any, read_checkpoint,
                              save_checkpoint)
 from zole.models import build_model
-from zole.onnx.export import export_onnx, set_metadata
+from zole.onnx.export import META_MEAN_RIGHT, export_onnx, set_metadata
 from zole.onnx.weights import read_onnx_weights
 from zole.onnx_runtime import META_MEAN
 
@@ -23,7 +23,7 @@ def _model(arch, width=0.125, seed=0):
     torch.manual_seed(seed)
     model = build_model(arch, width=width)
     with torch.no_grad():
-        model.mean.copy_(torch.rand(1, 3, 1, 1))
+        model.mean.copy_(torch.rand(2, 3, 1, 1))  # each image its own mean
         for name, parameter in model.named_parameters():
             if name.endswith("bias"):
                 parameter.normal_()
@@ -38,7 +38,8 @@ def test_pt_onnx_pt_is_bit_exact(tmp_path, arch):
     convert_checkpoint(tmp_path / "a.onnx", tmp_path / "b.pt")
     before, after = read_checkpoint(tmp_path / "a.pt"), read_checkpoint(tmp_path / "b.pt")
     assert after["config"] == before["config"] == {"arch": arch, "width": 0.125}
-    assert after["mean"] == before["mean"]
+    assert after["mean"] == before["mean"] and after["mean_right"] == before["mean_right"]
+    assert after["mean"] != after["mean_right"]
     assert list(after["state_dict"]) == list(before["state_dict"])
     for key, value in before["state_dict"].items():
         assert torch.equal(after["state_dict"][key], value), key
@@ -99,7 +100,8 @@ def test_bad_onnx_files_are_refused(tmp_path):
     set_metadata(proto, {META_MEAN: "[0.1, 0.2, 0.3]"})
     onnx.save(proto, str(tmp_path / "mean.onnx"))
     state_dict, _, _ = load_any(tmp_path / "mean.onnx")  # raw: the metadata is the mean
-    assert state_dict["mean"].reshape(-1).tolist() == pytest.approx([0.1, 0.2, 0.3])
+    assert state_dict["mean"][0].reshape(-1).tolist() == pytest.approx([0.1, 0.2, 0.3])
+    assert torch.equal(state_dict["mean"][1], model.mean[1])
     deploy = onnx.load(str(export_onnx(model, tmp_path / "d.onnx")))
     set_metadata(deploy, {META_MEAN: "[0.1, 0.2, 0.3]"})
     onnx.save(deploy, str(tmp_path / "disagree.onnx"))
@@ -118,5 +120,20 @@ def test_bad_onnx_files_are_refused(tmp_path):
         load_any(tmp_path / "missing.onnx")
 
 
+def test_a_model_written_with_one_mean_reads_it_for_both_images(tmp_path):
+    model = _model("DispNetC", seed=5)
+    proto = onnx.load(str(export_onnx(model, tmp_path / "d.onnx")))
+    # as exported before the right image had its own mean: no META_MEAN_RIGHT, a 1x3x1x1 mean
+    kept = [prop for prop in proto.metadata_props if prop.key != META_MEAN_RIGHT]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(kept)
+    mean = next(t for t in proto.graph.initializer if t.name == "mean")
+    mean.CopyFrom(numpy_helper.from_array(model.mean[:1].numpy(), "mean"))
+    set_metadata(proto, {META_MEAN: json_mean(model)})
+    onnx.save(proto, str(tmp_path / "old.onnx"))
+    state_dict, _, _ = load_any(tmp_path / "old.onnx")
+    assert torch.equal(state_dict["mean"], model.mean[:1].expand(2, 3, 1, 1))
+
+
 def json_mean(model):
-    return str([float(v) for v in model.mean.reshape(-1).tolist()])
+    return str([float(v) for v in model.mean[0].reshape(-1).tolist()])

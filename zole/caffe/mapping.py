@@ -5,13 +5,16 @@ exactly as the Caffe layer)::
 
     <layer>.weight  = blobs[0] of Caffe layer <layer>   (conv: out x in x kH x kW,
     <layer>.bias    = blobs[1]                            deconv: in x out x kH x kW, as Caffe)
-    mean            = blobs[2] of img0s_aug, 1x3x1x1     (per-channel mean in 0..1 units)
+    mean[0]         = blobs[2] of img0s_aug, 1x3x1x1     (per-channel mean of the left image)
+    mean[1]         = blobs[2] of img1s_aug, 1x3x1x1     (per-channel mean of the right image)
 
-The DataAugmentation layers ``img0s_aug``/``img1s_aug`` hold [0] an iteration counter 1x1x1x1,
-[1] a per-pixel mean 1x3xHxW and [2] the per-channel mean 1x3x1x1, the only one DispNetC uses
-(``mean_per_pixel: false``). Blobs [0] and [1] are the only known-harmless blobs: they are not
-loaded. ``img1s_aug``, when present, must agree with ``img0s_aug`` within
-``MEAN_AGREEMENT_ATOL`` because our model subtracts one mean from both images.
+The DataAugmentation layers ``img0s_aug``/``img1s_aug`` normalise the left and the right image;
+each holds [0] an iteration counter 1x1x1x1, [1] a per-pixel mean 1x3xHxW and [2] the
+per-channel mean 1x3x1x1, the only one DispNetC uses (``mean_per_pixel: false``). Blobs [0] and
+[1] are the only known-harmless blobs: they are not loaded. Caffe estimates the two means
+separately, over different images, so they differ a little; each is kept for its own image. A
+net with ``img0s_aug`` only uses its mean for both images. A legacy (V1 ``layers``) net has no
+DataAugmentation layer at all: its mean must be given (``mean=``, ``--mean B G R``).
 
 Layers without blobs (ReLU, Concat, Correlation1D, ...) are ignored. Everything else that does
 not fit - a missing layer or blob, a blob our model lacks, a wrong shape or layer type - is
@@ -32,11 +35,8 @@ MEAN_KEY = "mean"
 MEAN_LAYER = "img0s_aug"
 MEAN_LAYER_RIGHT = "img1s_aug"
 MEAN_LAYER_TYPE = "DataAugmentation"
+MEAN_LAYERS = (MEAN_LAYER, MEAN_LAYER_RIGHT)  # the rows of the model's mean, left then right
 ITERATION_BLOB, PER_PIXEL_MEAN_BLOB, MEAN_BLOB = 0, 1, 2
-# Left and right means are accumulated separately by Caffe over different images; 0.01 in
-# 0..1 units (2.6 grey levels) accepts that spread and refuses means that belong to different
-# nets.
-MEAN_AGREEMENT_ATOL = 0.01
 # The per-pixel mean we write is the channel mean repeated over the H x W = 384 x 768 training
 # crop of the Caffe recipe: the size a DataAugmentation layer with that crop allocates.
 # DispNetC never reads it (mean_per_pixel: false); the dispflownet Caffe copies only blob 2.
@@ -110,13 +110,15 @@ def _expected_layers(expected: Mapping[str, Sequence[int]]) -> Dict[str, Dict[in
 def state_dict_from_caffe(net: CaffeNet, expected: Mapping[str, Sequence[int]], *,
                           layer_types: Optional[Mapping[str, str]] = None,
                           source: str = "Caffe checkpoint",
-                          target: str = "the model") -> Dict[str, torch.Tensor]:
+                          target: str = "the model",
+                          mean: Optional[Sequence[float]] = None) -> Dict[str, torch.Tensor]:
     """Our state_dict (float32 tensors) from ``net``'s blobs.
 
     ``expected``: state_dict key -> shape of the target model. ``layer_types``: Caffe type of
     each weighted layer (from ``model.caffe_layers()``); a file layer with a different known
     type is refused (HDF5 keeps no types, so ``""`` is not checked). ``source`` and ``target``
-    name both sides in the error message.
+    name both sides in the error message. ``mean``: B, G, R (0..1) for both images of a net
+    without DataAugmentation layers (a legacy V1 net); refused for a net that has its own.
     """
     problems = _Mismatches()
     file_layers = _layers_with_blobs(net, problems)
@@ -149,13 +151,13 @@ def state_dict_from_caffe(net: CaffeNet, expected: Mapping[str, Sequence[int]], 
 
     expected_names = set(_expected_layers(expected))
     for name, layer in file_layers.items():
-        if name not in expected_names and name not in (MEAN_LAYER, MEAN_LAYER_RIGHT):
+        if name not in expected_names and name not in MEAN_LAYERS:
             problems.extra.append(f"{name} ({layer.type or 'layer'} with {len(layer.blobs)} "
                                   "blobs)")
     if MEAN_KEY in expected:
-        mean = _mean_blob(file_layers, tuple(expected[MEAN_KEY]), problems)
-        if mean is not None:
-            state_dict[MEAN_KEY] = mean
+        means = _mean_blobs(file_layers, tuple(expected[MEAN_KEY]), mean, source, problems)
+        if means is not None:
+            state_dict[MEAN_KEY] = means
     problems.raise_if_any(source, target)
     return state_dict
 
@@ -165,75 +167,97 @@ def _tensor(blob: CaffeBlob, shape: Sequence[int]) -> torch.Tensor:
     return torch.from_numpy(np.array(blob.data, dtype=np.float32).reshape(tuple(shape)))
 
 
-def _mean_blob(file_layers: Mapping[str, CaffeLayer], shape: tuple,
-               problems: _Mismatches) -> Optional[torch.Tensor]:
+def _no_mean_message(source: str) -> str:
+    return (f"{source} has no DataAugmentation mean (a legacy V1 net?); pass --mean B G R "
+            "(per-channel mean of both images, BGR, 0..1)")
+
+
+def check_mean(mean: Sequence[float], source: str = "mean") -> np.ndarray:
+    """A user's ``--mean B G R`` as 1 x 3 x 1 x 1 float32: three finite values in 0..1 (the
+    network sees ``bgr x 1/255 - mean``), or BlobMismatchError."""
+    try:
+        values = np.asarray(mean, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise BlobMismatchError(f"{source}: the mean must be 3 numbers B G R, got "
+                                f"{mean!r}") from None
+    if values.size != 3 or not np.isfinite(values).all():
+        raise BlobMismatchError(f"{source}: the mean must be 3 finite numbers B G R, got "
+                                f"{values.tolist()}")
+    if values.min() < 0.0 or values.max() > 1.0:
+        raise BlobMismatchError(f"{source}: mean {values.tolist()} is outside 0..1; it is in "
+                                "units of the image x 1/255 (divide 0..255 values by 255)")
+    return values.astype(np.float32).reshape(1, 3, 1, 1)
+
+
+def _mean_blobs(file_layers: Mapping[str, CaffeLayer], shape: tuple,
+                given: Optional[Sequence[float]], source: str,
+                problems: _Mismatches) -> Optional[torch.Tensor]:
+    """The model's ``mean`` (one row per view) from img0s_aug and img1s_aug, or from ``given``
+    when the net has neither."""
+    view_shape = (1,) + shape[1:]
+    present = [name for name in MEAN_LAYERS if name in file_layers]
+    if not present:
+        if given is None:
+            if problems.missing or problems.extra or problems.wrong:
+                problems.missing.append(f"{MEAN_LAYER} ({_no_mean_message(source)})")
+                return None
+            raise BlobMismatchError(_no_mean_message(source))
+        return torch.from_numpy(check_mean(given, source)).expand(shape).clone()
+    if given is not None:
+        raise BlobMismatchError(f"{source} has its own DataAugmentation mean ({', '.join(present)} "
+                                "blob 2); drop --mean")
     means = {}
-    for name in (MEAN_LAYER, MEAN_LAYER_RIGHT):
-        layer = file_layers.get(name)
-        if layer is None:
-            if name == MEAN_LAYER:
-                problems.missing.append(f"{MEAN_LAYER} ({MEAN_LAYER_TYPE} mean, blob "
-                                        f"{MEAN_BLOB} {format_shape(shape)})")
-            continue
+    for name in present:
+        layer = file_layers[name]
         label = f"{name} blob {MEAN_BLOB} (per-channel mean)"
         if len(layer.blobs) <= MEAN_BLOB:
-            problems.missing.append(f"{label} {format_shape(shape)}")
+            problems.missing.append(f"{label} {format_shape(view_shape)}")
             continue
         for index in range(MEAN_BLOB + 1, len(layer.blobs)):
             problems.extra.append(f"{name} blob {index} {format_shape(layer.blobs[index].shape)}")
         blob = layer.blobs[MEAN_BLOB]
-        if not shape_matches(blob, shape):
+        if not shape_matches(blob, view_shape):
             problems.wrong.append(f"{label}: {format_shape(blob.shape)} in the file, "
-                                  f"{format_shape(shape)} in the model")
+                                  f"{format_shape(view_shape)} in the model")
             continue
-        means[name] = _tensor(blob, shape)
-    left, right = means.get(MEAN_LAYER), means.get(MEAN_LAYER_RIGHT)
-    if left is not None and right is not None:
-        if not torch.allclose(left, right, rtol=0.0, atol=MEAN_AGREEMENT_ATOL):
-            problems.wrong.append(
-                f"{MEAN_LAYER_RIGHT} mean {right.flatten().tolist()} disagrees with "
-                f"{MEAN_LAYER} mean {left.flatten().tolist()} by more than "
-                f"{MEAN_AGREEMENT_ATOL}")
-    return left
-
-
-def caffe_mean_of_right_image(net: CaffeNet) -> Optional[List[float]]:
-    """``img1s_aug``'s per-channel mean as 3 floats, or None (recorded in metadata because our
-    model keeps only ``img0s_aug``'s)."""
-    for layer in net.layers:
-        if layer.name == MEAN_LAYER_RIGHT and len(layer.blobs) > MEAN_BLOB:
-            values = np.asarray(layer.blobs[MEAN_BLOB].data, dtype=np.float64).reshape(-1)
-            return [float(value) for value in values]
-    return None
+        means[name] = _tensor(blob, view_shape)
+    if MEAN_LAYER not in present:
+        problems.missing.append(f"{MEAN_LAYER} ({MEAN_LAYER_TYPE} mean of the left image, blob "
+                                f"{MEAN_BLOB} {format_shape(view_shape)})")
+    if len(means) != len(present) or MEAN_LAYER not in means:
+        return None
+    left = means[MEAN_LAYER]
+    return torch.cat([left, means.get(MEAN_LAYER_RIGHT, left)]).reshape(shape)
 
 
 def caffe_net_from_state_dict(state_dict: Mapping[str, torch.Tensor],
                               layers: Sequence[Tuple[str, str]], *, name: str = "",
                               per_pixel_mean_hw: Tuple[int, int] = PER_PIXEL_MEAN_HW,
                               iteration_count: int = ITERATION_COUNT) -> CaffeNet:
-    """The Caffe net whose blobs a deploy DispNetC loads: ``img0s_aug`` and ``img1s_aug`` (the
-    same mean in both) then ``layers``, ``(caffe_name, caffe_type)`` in prototxt order, each
-    with [weight, bias]. ``state_dict`` must hold exactly those weights and ``mean``."""
+    """The Caffe net whose blobs a deploy DispNetC loads: ``img0s_aug`` and ``img1s_aug`` (rows
+    0 and 1 of ``mean``; a mean of 3 values goes to both) then ``layers``,
+    ``(caffe_name, caffe_type)`` in prototxt order, each with [weight, bias]. ``state_dict``
+    must hold exactly those weights and ``mean``."""
     wanted = {f"{layer}.{param}" for layer, _ in layers for param in BLOB_OF_PARAM} | {MEAN_KEY}
     missing = sorted(wanted - set(state_dict))
     extra = sorted(set(state_dict) - wanted)
     if missing or extra:
         raise BlobMismatchError(f"state_dict does not fit the Caffe layer list: missing "
                                 f"{missing or 'none'}, extra {extra or 'none'}")
-    mean = _numpy(state_dict[MEAN_KEY])
-    if mean.size != 3:
-        raise BlobMismatchError(f"mean has shape {format_shape(mean.shape)}, expected 3 values "
-                                "(1x3x1x1)")
-    mean = mean.reshape(1, 3, 1, 1)
+    means = _numpy(state_dict[MEAN_KEY])
+    if means.size not in (3, 3 * len(MEAN_LAYERS)):
+        raise BlobMismatchError(f"mean has shape {format_shape(means.shape)}, expected 2x3x1x1 "
+                                "(left, right) or 3 values (both)")
+    means = np.broadcast_to(means.reshape(-1, 3, 1, 1), (len(MEAN_LAYERS), 3, 1, 1))
     height, width = per_pixel_mean_hw
-    mean_blobs = [
-        CaffeBlob(np.full((1, 1, 1, 1), iteration_count, dtype=np.float32)),
-        CaffeBlob(np.ascontiguousarray(np.broadcast_to(mean, (1, 3, height, width)))),
-        CaffeBlob(mean),
-    ]
     net = CaffeNet(name=name)
-    for layer_name in (MEAN_LAYER, MEAN_LAYER_RIGHT):
-        net.layers.append(CaffeLayer(layer_name, MEAN_LAYER_TYPE, list(mean_blobs)))
+    for layer_name, mean in zip(MEAN_LAYERS, means):
+        mean = np.ascontiguousarray(mean).reshape(1, 3, 1, 1)
+        net.layers.append(CaffeLayer(layer_name, MEAN_LAYER_TYPE, [
+            CaffeBlob(np.full((1, 1, 1, 1), iteration_count, dtype=np.float32)),
+            CaffeBlob(np.ascontiguousarray(np.broadcast_to(mean, (1, 3, height, width)))),
+            CaffeBlob(mean),
+        ]))
     for layer_name, layer_type in layers:
         net.layers.append(CaffeLayer(layer_name, layer_type, [
             CaffeBlob(_numpy(state_dict[f"{layer_name}.{param}"])) for param in BLOB_OF_PARAM]))

@@ -3,8 +3,9 @@
 Every weighted Caffe layer is an ``nn.Conv2d`` ("Convolution") or ``nn.ConvTranspose2d``
 ("Deconvolution") child named exactly as in the release's prototxt, so a converted
 ``.caffemodel`` maps 1:1 onto ``state_dict`` (``<name>.weight``, ``<name>.bias``, and the
-``mean`` buffer = blob 2 of the ``img0s_aug`` DataAugmentation layer). Weight layouts are
-Caffe's: convolution (out, in, kH, kW), deconvolution (in, out, kH, kW).
+``mean`` buffer, 2 x 3 x 1 x 1: row 0 is blob 2 of the ``img0s_aug`` DataAugmentation layer, which
+normalises the left image, row 1 blob 2 of ``img1s_aug``, which normalises the right one). Weight
+layouts are Caffe's: convolution (out, in, kH, kW), deconvolution (in, out, kH, kW).
 
 The network is written once, as a class-level table (``LAYER_TABLE``) of the Caffe layers in
 prototxt order with kernel, stride, pad, num_output (at width 1.0), bottoms and tops. The
@@ -16,7 +17,7 @@ of DispNetC have two applications (left and right image) with one set of weights
 
 Blobs of DispNetC (B x C x H x W; input H, W multiples of 64)::
 
-    img0, img1          B x 3 x H x W        x 1/255 - mean (what Caffe's conv1 sees)
+    img0, img1          B x 3 x H x W        x 1/255 - mean[0] (left), mean[1] (right)
     conv1a, conv1b      B x 64 x H/2 x W/2   conv 7/2/3, shared
     conv2a, conv2b      B x 128 x H/4        conv 5/2/2, shared
     corr                B x 81 x H/4         Correlation1D(conv2a, conv2b), pad 40, max_disp. 40
@@ -47,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Dict, Iterable, List, Tuple, Union
+from typing import Dict, Iterable, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
@@ -57,7 +58,8 @@ from torch import nn
 from layers import Correlation1D
 
 __all__ = [
-    "INPUT_MULTIPLE", "LEAKY_SLOPE", "PREDICTIONS", "ROLE_PARAMS", "LayerSpec", "CorrelationSpec",
+    "INPUT_MULTIPLE", "LEAKY_SLOPE", "PREDICTIONS", "ROLE_PARAMS", "VIEWS", "LayerSpec",
+    "CorrelationSpec",
     "DispNetC", "DispNetS", "build_model", "compute_channel_mean", "preprocess",
 ]
 
@@ -68,6 +70,9 @@ INPUT_MULTIPLE = 64
 LEAKY_SLOPE = 0.1
 # Caffe's Eltwise coeff 0.00392156862745098 in front of img0s_aug / img1s_aug.
 INPUT_SCALE = 1.0 / 255.0
+# The two views, in the order of the rows of the ``mean`` buffer: img0 / img0s_aug is the left
+# image, img1 / img1s_aug the right one.
+VIEWS = ("left", "right")
 # The six prediction blobs, coarse to fine (loss6 .. loss1 of the train prototxt).
 PREDICTIONS = ("predict_flow6", "predict_flow5", "predict_flow4", "predict_flow3",
                "predict_flow2", "predict_flow1")
@@ -219,19 +224,25 @@ TableEntry = Union[LayerSpec, CorrelationSpec]
 
 
 def preprocess(bgr: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-    """What Caffe's conv1 sees: ``bgr x 1/255 - mean`` (Eltwise coeff 1/255, then the
-    DataAugmentation layer's per-channel mean). ``bgr``: B x 3 x H x W float, BGR 0..255."""
+    """What Caffe's conv1 sees: ``bgr x 1/255 - mean`` (Eltwise coeff 1/255, then a
+    DataAugmentation layer's per-channel mean, 3 values). ``bgr``: B x 3 x H x W float, BGR
+    0..255."""
     if bgr.dim() != 4 or bgr.shape[1] != 3:
         raise ValueError(f"preprocess expects B x 3 x H x W BGR images, got {tuple(bgr.shape)}")
     if not bgr.is_floating_point():
         raise ValueError(f"preprocess expects a floating point tensor (0..255), got {bgr.dtype}")
-    return bgr * INPUT_SCALE - mean.to(bgr.dtype)
+    if mean.numel() != 3:
+        # A model's 2 x 3 x 1 x 1 buffer would broadcast over a batch of 2 without complaint.
+        raise ValueError(f"preprocess takes one view's mean (3 values), got shape "
+                         f"{tuple(mean.shape)}; use model.preprocess(bgr, view)")
+    return bgr * INPUT_SCALE - mean.reshape(1, 3, 1, 1).to(bgr.dtype)
 
 
 def compute_channel_mean(images: Iterable) -> torch.Tensor:
     """Per-channel mean (1 x 3 x 1 x 1 float32, BGR, 0..1 units) of ``images``, the value Caffe's
     DataAugmentation layer estimates over the first training batches (``recompute_mean``) and
-    stores as blob 2. Every pixel has the same weight.
+    stores as blob 2: a row of a model's ``mean`` (row 0 from left images, row 1 from right
+    ones). Every pixel has the same weight.
 
     ``images`` yields BGR images in 0..255: numpy H x W x 3 or N x H x W x 3 (any dtype), or
     torch 3 x H x W or B x 3 x H x W.
@@ -288,9 +299,11 @@ class _DispNet(nn.Module):
             raise ValueError(f"{self.ARCH} width must be a positive finite number, got {width!r}")
         self.arch = self.ARCH
         self.width = float(width)
-        # Per-channel mean in 0..1 units, BGR (Caffe img0s_aug blob 2); zero until a checkpoint
-        # or compute_channel_mean sets it.
-        self.register_buffer("mean", torch.zeros(1, 3, 1, 1, dtype=torch.float32))
+        # Per-channel means in 0..1 units, BGR, one row per view of VIEWS (Caffe img0s_aug and
+        # img1s_aug blob 2: Caffe estimates each over its own images); zero until a checkpoint
+        # or compute_channel_mean sets them. Writing a 1 x 3 x 1 x 1 value (copy_, fill_) sets
+        # both rows.
+        self.register_buffer("mean", torch.zeros(len(VIEWS), 3, 1, 1, dtype=torch.float32))
 
         channels = {"img0": 3, "img1": 3}
         self._weighted: List[LayerSpec] = []
@@ -310,8 +323,9 @@ class _DispNet(nn.Module):
             else:
                 module = nn.ConvTranspose2d(in_channels, out_channels, entry.kernel_size,
                                             entry.stride, entry.pad)
-            _msra_(module.weight)
-            nn.init.zeros_(module.bias)  # bias_filler { type: "constant" } (value 0)
+            if not module.weight.is_meta:  # a meta-device skeleton has no values to fill
+                _msra_(module.weight)
+                nn.init.zeros_(module.bias)  # bias_filler { type: "constant" } (value 0)
             if entry.bias_mult[0] == 0:
                 module.bias.requires_grad_(False)  # lr_mult 0: frozen at zero
             setattr(self, entry.name, module)
@@ -350,9 +364,30 @@ class _DispNet(nn.Module):
         return tuple(plan)
 
     # -- forward -----------------------------------------------------------------------------
-    def preprocess(self, bgr: torch.Tensor) -> torch.Tensor:
-        """``bgr x 1/255 - mean`` for B x 3 x H x W BGR float images in 0..255."""
-        return preprocess(bgr, self.mean)
+    def preprocess(self, bgr: torch.Tensor, view: Optional[str] = None) -> torch.Tensor:
+        """``bgr x 1/255 - mean[view]`` for B x 3 x H x W BGR float images in 0..255; ``view``
+        is "left" (img0s_aug's mean) or "right" (img1s_aug's). Without ``view`` the two means
+        must be equal (every model trained here): the image's view is then irrelevant."""
+        if view is None:
+            if not torch.equal(self.mean[0], self.mean[1]):
+                raise ValueError(f"{self.arch} has two different means (left {self._mean_list(0)}, "
+                                 f"right {self._mean_list(1)}): call preprocess(image, 'left') "
+                                 "or preprocess(image, 'right')")
+            return preprocess(bgr, self.mean[0])
+        if view not in VIEWS:
+            raise ValueError(f"preprocess view must be one of {VIEWS}, got {view!r}")
+        return preprocess(bgr, self.mean[VIEWS.index(view)])
+
+    def _mean_list(self, row: int) -> List[float]:
+        return [round(float(value), 6) for value in self.mean[row].reshape(-1).tolist()]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # A state_dict from before the two means (one 1 x 3 x 1 x 1 mean): it is both views'.
+        key = prefix + "mean"
+        mean = state_dict.get(key)
+        if isinstance(mean, torch.Tensor) and mean.numel() == 3:
+            state_dict[key] = mean.reshape(1, 3, 1, 1).expand(self.mean.shape).clone()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _check_inputs(self, img0: torch.Tensor, img1: torch.Tensor) -> None:
         for label, image in (("img0", img0), ("img1", img1)):

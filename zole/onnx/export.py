@@ -11,8 +11,9 @@ initializers are then removed from the graph inputs again. ``zole.onnx.weights``
 back by name.
 
 ``export_onnx`` writes either that network (``raw=True``) or ``zole.onnx.pipeline.deploy_model``
-of it, with ``metadata_props`` (``zole.onnx_runtime.META_*``): graph kind, arch, width, mean,
-provenance (the checkpoint metadata, JSON), layout and quantisation. ``export_checkpoint`` is
+of it, with ``metadata_props`` (``zole.onnx_runtime.META_*``, and ``META_MEAN_RIGHT``): graph kind,
+arch, width, the left and the right image's means, provenance (the checkpoint metadata, JSON),
+layout and quantisation. A model with NaN / inf weights is refused. ``export_checkpoint`` is
 ``tools/export_onnx.py``: a checkpoint in any format of ``zole.checkpoint.FORMATS`` (default:
 the shipped one) to ``.onnx``, optionally int8-quantised (``zole.onnx.quantize``).
 """
@@ -30,7 +31,7 @@ import onnx
 import torch
 from torch import nn
 
-from zole.checkpoint import DEFAULT_CHECKPOINT, atomic_write, load_any
+from zole.checkpoint import DEFAULT_CHECKPOINT, atomic_write, check_finite, load_any
 from zole.inference import adapted_size
 from zole.models import build_model
 from zole.models.dispnet import INPUT_MULTIPLE
@@ -41,7 +42,8 @@ from zole.onnx_runtime import (DEPLOY_LAYOUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH
                                META_WIDTH, RAW_INPUTS, RAW_LAYOUT, RAW_OUTPUT)
 
 __all__ = ["DEFAULT_OPSET", "TRACE_SIZE", "QUANTIZATION_NONE", "DEFAULT_CALIBRATION_PAIRS",
-           "export_network", "export_onnx", "export_checkpoint", "set_metadata"]
+           "META_MEAN_RIGHT", "export_network", "export_onnx", "export_checkpoint",
+           "set_metadata"]
 
 # Opset 18: the first with Resize antialias (needed by the deploy pipeline); onnxruntime 1.14+.
 DEFAULT_OPSET = RESIZE_OPSET
@@ -52,6 +54,9 @@ QUANTIZATION_NONE = "none"
 # Target-domain pairs the int8 ranges are calibrated on (zole.onnx.quantize; defined here, where
 # the command line can read it without importing onnxruntime.quantization).
 DEFAULT_CALIBRATION_PAIRS = 32
+# metadata_props key of the right image's mean (JSON, 3 values; img1s_aug). META_MEAN holds the
+# left image's, as it did when there was one mean for both (a file without this key).
+META_MEAN_RIGHT = "zole.mean_right"
 
 
 def _check_size(size: Optional[Tuple[int, int]], raw: bool) -> Optional[Tuple[int, int]]:
@@ -125,8 +130,9 @@ def set_metadata(model: onnx.ModelProto, entries: Mapping[str, str]) -> None:
         model.metadata_props.add(key=key, value=str(value))
 
 
-def _mean_of(model: nn.Module) -> np.ndarray:
-    return model.mean.detach().to("cpu", torch.float32).numpy().reshape(1, 3, 1, 1)
+def _means_of(model: nn.Module) -> np.ndarray:
+    """2 x 3 x 1 x 1: the left and the right image's means."""
+    return model.mean.detach().to("cpu", torch.float32).numpy().reshape(2, 3, 1, 1)
 
 
 def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_OPSET,
@@ -141,18 +147,21 @@ def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_
     ``optimize``, ``fold_weights``: see ``export_network``.
     """
     size = _check_size(size, raw)
+    check_finite(model.state_dict(), f"{model.arch} to export as {path}")
     if not raw and opset < RESIZE_OPSET:
         raise ValueError(f"the deploy pipeline needs opset >= {RESIZE_OPSET} (Resize "
                          f"antialias), got {opset}; use raw=True (--raw) for older runtimes")
     network_size = size if raw or size is None else adapted_size(*size)
     network = export_network(model, opset, network_size, optimize, fold_weights)
-    exported = network if raw else deploy_model(network, _mean_of(model), size)
-    mean = [float(value) for value in _mean_of(model).reshape(-1)]
+    means = _means_of(model)
+    exported = network if raw else deploy_model(network, means, size)
+    left, right = ([float(value) for value in row.reshape(-1)] for row in means)
     set_metadata(exported, {
         META_GRAPH: GRAPH_RAW if raw else GRAPH_DEPLOY,
         META_ARCH: model.arch,
         META_WIDTH: json.dumps(float(model.width)),
-        META_MEAN: json.dumps(mean),
+        META_MEAN: json.dumps(left),
+        META_MEAN_RIGHT: json.dumps(right),
         META_PROVENANCE: json.dumps(dict(metadata or {}), sort_keys=True),
         META_LAYOUT: RAW_LAYOUT if raw else DEPLOY_LAYOUT,
         META_QUANTIZATION: QUANTIZATION_NONE,

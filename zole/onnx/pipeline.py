@@ -6,7 +6,8 @@ deploy net and ``zole.inference._deploy`` compute (blob names of the new nodes i
 
     left, right          uint8 N x H x W x 3 (BGR, NHWC: what cv2.imread gives)
     Cast, Mul 1/255      float N x H x W x 3
-    Sub mean             x 1/255 - mean (Eltwise coeff 1/255, img0s_aug blob 2)
+    Sub mean             x 1/255 - mean: left mean[0] (Eltwise coeff 1/255, img0s_aug blob 2),
+                         right mean[1] (img1s_aug blob 2)
     Transpose            float N x 3 x H x W                            [deploy/left_nchw]
     adapted (aH, aW)     ceil(H / 64) 64, ceil(W / 64) 64 from Shape   [deploy/adapted_size]
     Resize               -> img0, img1: N x 3 x aH x aW                 (the network's inputs)
@@ -22,11 +23,11 @@ that shrinks (the triangle of width in/out there, plain bilinear on an axis that
 ``exclude_outside`` drops and renormalises the taps beyond the border as PyTorch does. The
 input resize only ever enlarges; the output resize shrinks for images under 32 px.
 
-The mean is subtracted in NHWC, from the 3-vector tiled along a row (1 x 1 x W x 3,
-``deploy/mean_row``): onnxruntime broadcasts that over H in long contiguous runs, while a
-1 x 3 x 1 x 1 (or 3-element) operand costs one small loop per pixel, and onnxruntime moves the
-subtraction to NHWC by itself when the convolutions run in int8 (NHWC kernels): 4.5 ms
-instead of 20 ms for a 768 x 768 image, same values.
+Each view's mean is subtracted in NHWC, from its 3-vector tiled along a row (1 x 1 x W x 3,
+``deploy/left_mean_row``, ``deploy/right_mean_row``): onnxruntime broadcasts that over H in
+long contiguous runs, while a 1 x 3 x 1 x 1 (or 3-element) operand costs one small loop per
+pixel, and onnxruntime moves the subtraction to NHWC by itself when the convolutions run in
+int8 (NHWC kernels): 4.5 ms instead of 20 ms for a 768 x 768 image, same values.
 """
 from __future__ import annotations
 
@@ -46,7 +47,8 @@ __all__ = ["RESIZE_OPSET", "RESIZE_ATTRIBUTES", "MEAN_INITIALIZER", "DEPLOY_NODE
 RESIZE_OPSET = 18
 RESIZE_ATTRIBUTES = {"mode": "linear", "coordinate_transformation_mode": "half_pixel",
                      "antialias": 1, "exclude_outside": 1}
-# The state_dict key of the per-channel mean, kept as the initializer's name.
+# The state_dict key of the per-channel means (2 x 3 x 1 x 1: left, right), kept as the
+# initializer's name.
 MEAN_INITIALIZER = "mean"
 DEPLOY_NODE_PREFIX = "deploy/"
 
@@ -91,14 +93,16 @@ def _deploy_nodes(pre: _Nodes, post: _Nodes) -> None:
     out_size = pre.add("Concat", [batch, one, size], "output_size", axis=0)
 
     scale = pre.constant("input_scale", np.array(INPUT_SCALE, dtype=np.float32))
-    mean_pixel = pre.add("Reshape", [MEAN_INITIALIZER, pre.constant("pixel_shape",
-                                                                    _ints(1, 1, 1, 3))],
-                         "mean_pixel")
+    pixel_shape = pre.constant("pixel_shape", _ints(1, 1, 1, 3))
     row_repeats = pre.add("Concat", [one, one, pre.add("Slice", [shape, two, three],
                                                        "input_width"), one],
                           "row_repeats", axis=0)
-    mean_row = pre.add("Tile", [mean_pixel, row_repeats], "mean_row")      # 1 x 1 x W x 3
-    for view, blob in zip(DEPLOY_INPUTS, RAW_INPUTS):
+    rows = (zero, one, two)
+    for row, (view, blob) in enumerate(zip(DEPLOY_INPUTS, RAW_INPUTS)):
+        view_mean = pre.add("Slice", [MEAN_INITIALIZER, rows[row], rows[row + 1]],
+                            f"{view}_mean")                                # 1 x 3 x 1 x 1
+        mean_pixel = pre.add("Reshape", [view_mean, pixel_shape], f"{view}_mean_pixel")
+        mean_row = pre.add("Tile", [mean_pixel, row_repeats], f"{view}_mean_row")  # 1x1xWx3
         image = pre.add("Cast", [view], f"{view}_float", to=TensorProto.FLOAT)
         image = pre.add("Mul", [image, scale], f"{view}_scaled")
         image = pre.add("Sub", [image, mean_row], f"{view}_nomean")
@@ -121,7 +125,8 @@ def deploy_model(raw: onnx.ModelProto, mean: np.ndarray,
                  size: Optional[Tuple[int, int]] = None) -> onnx.ModelProto:
     """The deploy model: ``raw`` (not modified) wrapped in the nodes of the module docstring.
 
-    ``mean``: the 1 x 3 x 1 x 1 per-channel mean (BGR, 0..1), stored as initializer ``mean``.
+    ``mean``: the 2 x 3 x 1 x 1 per-channel means (BGR, 0..1) of the left and the right image
+    (a model's ``mean`` buffer), stored as initializer ``mean``.
     ``size``: (H, W) of a static-shape export (batch 1), None for dynamic N, H, W.
     """
     opset = next((entry.version for entry in raw.opset_import if entry.domain in ("", "ai.onnx")),
@@ -136,8 +141,8 @@ def deploy_model(raw: onnx.ModelProto, mean: np.ndarray,
         raise ValueError(f"deploy_model expects the bare network (inputs {RAW_INPUTS}, output "
                          f"{RAW_OUTPUT}), got inputs {names} and outputs {outputs}")
     mean = np.asarray(mean, dtype=np.float32)
-    if mean.shape != (1, 3, 1, 1):
-        raise ValueError(f"mean must be 1 x 3 x 1 x 1, got {mean.shape}")
+    if mean.shape != (len(DEPLOY_INPUTS), 3, 1, 1):
+        raise ValueError(f"mean must be 2 x 3 x 1 x 1 (left, right), got {mean.shape}")
 
     model = onnx.ModelProto()
     model.CopyFrom(raw)

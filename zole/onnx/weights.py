@@ -1,9 +1,11 @@
 """An exported (or elsewhere edited / quantised) ONNX model back into a zole state_dict.
 
 ``read_onnx_weights(path)`` -> ``(state_dict, config, metadata)`` as every reader of
-``zole.checkpoint.FORMATS`` returns. The config (arch, width), the mean and the provenance
-come from ``metadata_props`` (``zole.onnx_runtime.META_*``, written by ``zole.onnx.export``);
-each state_dict tensor is the initializer of the same name, which the export keeps stable.
+``zole.checkpoint.FORMATS`` returns. The config (arch, width), the means and the provenance
+come from ``metadata_props`` (``zole.onnx_runtime.META_*``, ``META_MEAN_RIGHT``, written by
+``zole.onnx.export``); each state_dict tensor is the initializer of the same name, which the
+export keeps stable. A model written before the right image had its own mean (no
+``META_MEAN_RIGHT``, a 1 x 3 x 1 x 1 ``mean`` initializer) has its one mean for both images.
 
 A statically quantised model (``onnxruntime.quantization``, QDQ format) has no float
 initializer ``conv1.weight`` but ``conv1.weight_quantized`` read through a DequantizeLinear
@@ -26,6 +28,7 @@ from onnx import numpy_helper
 
 from zole.checkpoint import CheckpointError, Loaded
 from zole.models import build_model
+from zole.onnx.export import META_MEAN_RIGHT
 from zole.onnx.optimize import unfold_weights
 from zole.onnx.pipeline import MEAN_INITIALIZER
 from zole.onnx_runtime import META_ARCH, META_MEAN, META_PROVENANCE, META_WIDTH
@@ -46,6 +49,17 @@ def _load(path: Path) -> onnx.ModelProto:
                               f"{str(error)[:200]})") from None
 
 
+def _mean_value(props: Dict[str, str], key: str, path: Path) -> list:
+    try:
+        mean = json.loads(props[key])
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{path}: ONNX metadata is not valid JSON ({error})") from None
+    if not (isinstance(mean, list) and len(mean) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in mean)):
+        raise CheckpointError(f"{path}: metadata {key} is {mean!r}, not 3 numbers")
+    return mean
+
+
 def _metadata(model: onnx.ModelProto, path: Path) -> Tuple[dict, list, dict]:
     props = {prop.key: prop.value for prop in model.metadata_props}
     missing = [key for key in (META_ARCH, META_WIDTH, META_MEAN) if key not in props]
@@ -54,18 +68,18 @@ def _metadata(model: onnx.ModelProto, path: Path) -> Tuple[dict, list, dict]:
                               "by zole (tools/export_onnx.py) carry the model config")
     try:
         width = json.loads(props[META_WIDTH])
-        mean = json.loads(props[META_MEAN])
         provenance = json.loads(props.get(META_PROVENANCE, "{}"))
     except json.JSONDecodeError as error:
         raise CheckpointError(f"{path}: ONNX metadata is not valid JSON ({error})") from None
     if isinstance(width, bool) or not isinstance(width, (int, float)):
         raise CheckpointError(f"{path}: metadata {META_WIDTH} is {width!r}, not a number")
-    if not (isinstance(mean, list) and len(mean) == 3
-            and all(isinstance(v, (int, float)) for v in mean)):
-        raise CheckpointError(f"{path}: metadata {META_MEAN} is {mean!r}, not 3 numbers")
+    means = [_mean_value(props, key, path) for key in (META_MEAN, META_MEAN_RIGHT)
+             if key in props]
     if not isinstance(provenance, dict):
         raise CheckpointError(f"{path}: metadata {META_PROVENANCE} is not a JSON object")
-    return {"arch": props[META_ARCH], "width": float(width)}, mean, provenance
+    if len(means) == 1:  # written when one mean served both images
+        means = means * 2
+    return {"arch": props[META_ARCH], "width": float(width)}, means, provenance
 
 
 def _dequantized(model: onnx.ModelProto, arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
@@ -106,11 +120,13 @@ def read_onnx_weights(path) -> Loaded:
     except ValueError as error:
         raise CheckpointError(f"{path}: metadata config {config} does not build a model "
                               f"({error})") from None
-    stored_mean = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
-    if MEAN_INITIALIZER in arrays and not np.array_equal(
-            arrays[MEAN_INITIALIZER].reshape(1, 3, 1, 1), stored_mean):
-        raise CheckpointError(f"{path}: metadata {META_MEAN} {mean} disagrees with the graph's "
-                              f"mean initializer {arrays[MEAN_INITIALIZER].reshape(-1).tolist()}")
+    stored_mean = np.asarray(mean, dtype=np.float32).reshape(2, 3, 1, 1)
+    graph_mean = arrays.get(MEAN_INITIALIZER)  # deploy graphs only; 1 x 3 x 1 x 1 in old ones
+    if graph_mean is not None and (graph_mean.size not in (3, 6) or not np.array_equal(
+            np.broadcast_to(graph_mean.reshape(-1, 3, 1, 1), stored_mean.shape), stored_mean)):
+        raise CheckpointError(f"{path}: metadata {META_MEAN}/{META_MEAN_RIGHT} "
+                              f"{stored_mean.reshape(2, 3).tolist()} disagrees with the graph's "
+                              f"mean initializer {graph_mean.reshape(-1).tolist()}")
     arrays[MEAN_INITIALIZER] = stored_mean
     # In the model's key order; a key without a tensor is left out for the caller's check.
     state_dict = {key: torch.from_numpy(np.array(arrays[key], copy=True))

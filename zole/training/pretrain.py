@@ -21,7 +21,7 @@ from zole.config import PretrainConfig
 from zole.data import InMemoryCache, RandomCrop, SyntheticAugment
 from zole.data.factory import KINDS, make_dataset
 from zole.evaluation import evaluate, model_predictor
-from zole.models import build_model, compute_channel_mean
+from zole.models import VIEWS, build_model, compute_channel_mean
 
 from .engine import Trainer, build_optimizer, learning_rate, setup_distributed
 from .losses import multiscale_l1_loss
@@ -109,10 +109,11 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     model = build_model(run.arch, run.width).to(dist_info.device)
     cached, train_data = _training_data(run)
     if not run.resume:
-        # The per-channel mean of the training images (Caffe's img0s_aug blob 2).
+        # The per-channel mean of each view's training images (Caffe's img0s_aug and img1s_aug
+        # blob 2), one row of model.mean per view.
         count = min(len(cached), 200)
-        mean = compute_channel_mean(cached[i]["left"] for i in range(count))
-        model.mean.copy_(mean.reshape(model.mean.shape).to(model.mean))
+        means = [compute_channel_mean(cached[i][view] for i in range(count)) for view in VIEWS]
+        model.mean.copy_(torch.cat(means).to(model.mean))
     optimizer = build_optimizer(model, run.recipe.solver)
     stream = BatchStream(train_data, run.recipe.batch_size, run.seed,
                          rank=dist_info.rank, world_size=dist_info.world_size)
@@ -124,8 +125,8 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
 
     def step(iteration):
         batch = stream.batch(iteration)
-        left = model.preprocess(batch["left"].to(dist_info.device))
-        right = model.preprocess(batch["right"].to(dist_info.device))
+        left = model.preprocess(batch["left"].to(dist_info.device), "left")
+        right = model.preprocess(batch["right"].to(dist_info.device), "right")
         model.train()
         predictions = net(left, right)
         loss, terms = multiscale_l1_loss(predictions, batch["disp"].to(dist_info.device),
