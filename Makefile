@@ -8,7 +8,9 @@ STAMP := $(VENV)/.zole-installed
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt setup.py
+# requirements.txt: everything, the `train` extra included, for the tests (setup.py's own
+# install_requires are the torch-free runtime); zole/commands.py: the console entry points.
+$(STAMP): requirements.txt setup.py zole/commands.py
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q -r requirements.txt
 	$(PY) -m pip install -q --no-build-isolation --no-deps -e .

@@ -14,3 +14,23 @@ def tiny_checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
     save_checkpoint(path, model, {"source": "test", "training": "random init"})
     return str(path)
+
+
+@pytest.fixture(scope="session")
+def no_training_extra(tmp_path_factory):
+    """Environment variables of a runtime-only install (``pip install zole``): PYTHONPATH starts
+    with fake packages for every module of the ``train`` extra (torch, onnx, ...) that raise
+    ModuleNotFoundError, as an absent package does."""
+    import os
+
+    from zole.cli import TRAIN_EXTRA_MODULES
+
+    fakes = tmp_path_factory.mktemp("no_training_extra")
+    for name in TRAIN_EXTRA_MODULES:
+        (fakes / name).mkdir()
+        (fakes / name / "__init__.py").write_text(
+            f"raise ModuleNotFoundError(\"No module named '{name}' (a runtime-only test "
+            f"environment)\", name={name!r})\n")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(fakes)] + [p for p in [env.get("PYTHONPATH")] if p])
+    return env

@@ -15,7 +15,9 @@ hidden ground truth). --save-disparity DIR writes each prediction as PFM.
 
 --resolution WxH feeds the model at that size (the paper tests phones at 1024x1024 and KITTI at
 1280x384) and scales the disparity back; --zoom r is eq. (1), (1/r) down_r(S(up_r(P))). With
-neither --checkpoint, --model nor --baseline, the shipped model is evaluated.
+neither --checkpoint, --model nor --baseline, the shipped model is evaluated. --output and
+--save-disparity are checked before the evaluation starts (writable folders, outside --root).
+User errors end in one line on stderr and exit code 2.
 """
 import argparse
 import os
@@ -29,8 +31,8 @@ import torch
 
 from zole.baselines import BASELINES, baseline_predictor, pairwise_predictor
 from zole.checkpoint import load_checkpoint
-from zole.cli import (UserError, add_dataclass_arguments, dataclass_from_arguments, run_cli,
-                      write_resolved_config)
+from zole.cli import (UserError, add_dataclass_arguments, check_writable_output,
+                      dataclass_from_arguments, run_cli, same_path, write_resolved_config)
 from zole.data import write_pfm
 from zole.data.factory import KINDS
 from zole.evaluation import evaluate, model_predictor
@@ -114,6 +116,30 @@ def disparity_writer(folder: str) -> Callable:
     return write
 
 
+def check_outputs(config: EvaluateConfig) -> None:
+    """--output and --save-disparity: writable folders, not inside the dataset (--root)."""
+    for flag, folder in (("--output", config.output), ("--save-disparity", config.save_disparity)):
+        if folder is None:
+            continue
+        check_writable_output(folder, flag, folder=True)
+        if config.root is not None and _within(folder, config.root):
+            raise UserError(f"{flag} {folder} is inside --root {config.root}: the dataset is "
+                            "an input (a PFM there could replace its ground truth); write "
+                            "outside it")
+
+
+def _within(path: str, root: str) -> bool:
+    """Whether ``path`` is ``root`` or lies below it (real paths: links resolved)."""
+    path = os.path.abspath(path)
+    while True:
+        if same_path(path, root):
+            return True
+        parent = os.path.dirname(path)
+        if parent == path:
+            return False
+        path = parent
+
+
 def main(argv) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -122,6 +148,11 @@ def main(argv) -> int:
     resolution = parse_resolution(config.resolution) if config.resolution is not None else None
     if config.batch_size < 1:
         raise UserError(f"--batch-size must be >= 1, got {config.batch_size}")
+    if config.num_pairs is not None and config.num_pairs < 1:
+        raise UserError(f"--num-pairs must be >= 1, got {config.num_pairs}")
+    if config.threads < 0:
+        raise UserError(f"--threads must be >= 0 (0: the default), got {config.threads}")
+    check_outputs(config)  # before the work: a bad --output must not waste an evaluation
     predict, label = make_predictor(config, resolution)  # first: a bad model path fails fast
     dataset, ground_truth = evaluation_data(config.dataset, config.split, config.root,
                                             config.num_pairs, config.image_size, config.seed)

@@ -6,13 +6,16 @@
 Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W x 3 BGR, any
 size; output ``disparity``: float32 N x H x W, positive, at the input size; see
 ``zole.onnx_runtime``). ``--raw``: the bare network. ``--quantize int8``: static QDQ int8 for
-phones, calibrated on PhoneStereo("train") pairs. All logic is in ``zole.onnx.export``; user
-errors end in one line on stderr and exit code 2.
+phones, calibrated on PhoneStereo("train") pairs. All logic is in ``zole.onnx.export``; the
+output is checked (writable, not the checkpoint) before the export starts, and its folder
+made. User errors end in one line on stderr and exit code 2.
 """
 import argparse
+import os
 
 from zole.checkpoint import DEFAULT_CHECKPOINT
-from zole.cli import run_cli
+from zole.cli import UserError, check_writable_output, refuse_overwriting_inputs, run_cli
+from zole.io import MIN_INPUT_SIZE
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET, export_checkpoint
 
 
@@ -38,8 +41,16 @@ def main(argv) -> int:
                              f"(default {DEFAULT_CALIBRATION_PAIRS})")
     args = parser.parse_args(argv)
     if (args.height is None) != (args.width is None):
-        raise ValueError("give both --height and --width for a static-shape export, or neither")
+        raise UserError("give both --height and --width for a static-shape export, or neither")
     size = None if args.height is None else (args.height, args.width)
+    if size is not None and not args.raw and min(size) < MIN_INPUT_SIZE:
+        raise UserError(f"--height {args.height} --width {args.width}: the deploy pipeline "
+                        f"takes images of at least {MIN_INPUT_SIZE} px per side")
+    if args.calibration_pairs < 1:
+        raise UserError(f"--calibration-pairs must be >= 1, got {args.calibration_pairs}")
+    check_writable_output(args.output, "--output")
+    refuse_overwriting_inputs([("--output", args.output)], [("--checkpoint", args.checkpoint)])
+    os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     written = export_checkpoint(args.output, args.checkpoint, raw=args.raw, opset=args.opset,
                                 size=size, quantize=args.quantize,
                                 calibration_pairs=args.calibration_pairs)

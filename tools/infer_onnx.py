@@ -9,20 +9,24 @@ Outputs are POSITIVE left-view disparity in pixels: ``.pfm`` (float32), ``.npy``
 ``.png`` (16-bit KITTI style, value = disparity x 256). ``--zoom r`` runs the model on the pair
 resized by r (OpenCV INTER_LINEAR) and brings the disparity back (resized, divided by r).
 The latency of every pair (wall clock of resizing + onnxruntime) and their median are printed.
-Needs onnxruntime, numpy and OpenCV only (tqdm for the progress bar, if installed). User
-errors end in one line on stderr and exit code 2.
+Images must be at least 64 px per side (``zole.io.MIN_INPUT_SIZE``); in a folder, two images
+with one name (``a.png``, ``a.PNG``) are refused. Outputs are checked before the first pair
+runs: they must be writable, must not be an input (file or folder) and must not collide.
+Needs onnxruntime, numpy and OpenCV only (``pip install zole``; tqdm for the progress bar, if
+installed). User errors end in one line on stderr and exit code 2.
 """
 import argparse
+import math
 import os
 import statistics
 import sys
 import time
 
-import cv2
-
-from zole.cli import UserError, run_cli
-from zole.onnx_runtime import (DISPARITY_WRITERS, StereoSession, find_pairs, read_pair,
-                               write_colorized, write_disparity)
+from zole.cli import (UserError, check_writable_output, refuse_colliding_outputs,
+                      refuse_overwriting_inputs, run_cli)
+from zole.io import quiet_opencv_logging
+from zole.onnx_runtime import (DISPARITY_WRITERS, IMAGE_SUFFIXES, StereoSession, find_pairs,
+                               read_pair, write_colorized, write_disparity)
 
 try:
     from tqdm import tqdm
@@ -55,38 +59,82 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _single_job(args):
+    if args.left is None or args.right is None or args.output is None:
+        raise UserError("one-pair mode needs --left, --right and --output")
+    outputs = [("--output", args.output), ("--colorize", args.colorize)]
+    for (flag, path), suffixes in zip(outputs, (DISPARITY_WRITERS, IMAGE_SUFFIXES)):
+        if path is not None:
+            check_writable_output(path, flag)
+            if os.path.splitext(path)[1].lower() not in suffixes:
+                raise UserError(f"{flag} {path}: unknown extension (expected "
+                                f"{', '.join(suffixes)})")
+    refuse_overwriting_inputs(outputs, [("--left", args.left), ("--right", args.right),
+                                        ("--model", args.model)])
+    refuse_colliding_outputs(outputs)
+    name = os.path.splitext(os.path.basename(args.left))[0]
+    return [(name, args.left, args.right, args.output, args.colorize)]
+
+
+def _folder_jobs(args):
+    if args.output_dir is None:
+        raise UserError("folder mode needs --output-dir")
+    folders = [("--output-dir", args.output_dir), ("--colorize-dir", args.colorize_dir)]
+    for flag, path in folders:
+        if path is not None:
+            check_writable_output(path, flag, folder=True)
+    pairs = find_pairs(args.left_dir, args.right_dir, args.pairs_dir)
+    # Not even into an input folder: a PNG there replaces the input of that name, and any
+    # image there is an input of the next run.
+    refuse_overwriting_inputs(folders, [("an input folder", os.path.dirname(path))
+                                        for _, left, right in pairs for path in (left, right)],
+                              "outputs must not go into a folder of input images")
+    jobs = [(name, left, right, os.path.join(args.output_dir, f"{name}.{args.format}"),
+             None if args.colorize_dir is None else os.path.join(args.colorize_dir,
+                                                                  f"{name}.png"))
+            for name, left, right in pairs]
+    # --colorize-dir equal to --output-dir is fine for .pfm/.npy, not for --format png.
+    refuse_colliding_outputs((flag, path) for job in jobs
+                             for flag, path in (("--output-dir", job[3]),
+                                                ("--colorize-dir", job[4])))
+    refuse_overwriting_inputs([("--output-dir", job[3]) for job in jobs]
+                              + [("--colorize-dir", job[4]) for job in jobs],
+                              [("--model", args.model)])
+    return jobs
+
+
 def _jobs(args):
-    """(name, left, right, output, colour picture or None) for every pair to run."""
+    """(name, left, right, output, colour picture or None) for every pair to run; every output
+    checked before any work: writable, not an input, no two alike."""
     folder_mode = any(getattr(args, key) is not None
-                      for key in ("left_dir", "right_dir", "pairs_dir", "output_dir"))
+                      for key in ("left_dir", "right_dir", "pairs_dir", "output_dir",
+                                  "colorize_dir"))
     single_mode = any(getattr(args, key) is not None
                       for key in ("left", "right", "output", "colorize"))
     if folder_mode == single_mode:
         raise UserError("give either --left, --right and --output (one pair) or --output-dir "
                         "with --left-dir/--right-dir or --pairs-dir (a folder), not both")
-    if single_mode:
-        if args.left is None or args.right is None or args.output is None:
-            raise UserError("one-pair mode needs --left, --right and --output")
-        name = os.path.splitext(os.path.basename(args.left))[0]
-        return [(name, args.left, args.right, args.output, args.colorize)]
-    if args.output_dir is None:
-        raise UserError("folder mode needs --output-dir")
-    pairs = find_pairs(args.left_dir, args.right_dir, args.pairs_dir)
-    for folder in (args.output_dir, args.colorize_dir):
-        if folder is not None:
-            os.makedirs(folder, exist_ok=True)
-    return [(name, left, right, os.path.join(args.output_dir, f"{name}.{args.format}"),
-             None if args.colorize_dir is None else os.path.join(args.colorize_dir,
-                                                                  f"{name}.png"))
-            for name, left, right in pairs]
+    if not (math.isfinite(args.zoom) and args.zoom > 0):
+        raise UserError(f"--zoom must be a positive number, got {args.zoom:g}")
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads must be >= 1, got {args.threads}")
+    return _single_job(args) if single_mode else _folder_jobs(args)
+
+
+def _make_folders(jobs) -> None:
+    for job in jobs:
+        for path in job[3:]:
+            if path is not None:
+                os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
 
 
 def main(argv) -> int:
     args = _parser().parse_args(argv)
     # OpenCV logs its own decoder errors; ours names the file, and stderr stays one line.
-    cv2.setLogLevel(0)
+    quiet_opencv_logging()
     jobs = _jobs(args)
     session = StereoSession(args.model, threads=args.threads)
+    _make_folders(jobs)
     folder_mode = args.output is None
     bar = tqdm(total=len(jobs), unit="pair", file=sys.stderr) if folder_mode and tqdm else None
     say = bar.write if bar is not None else print
@@ -94,7 +142,10 @@ def main(argv) -> int:
     for name, left_path, right_path, output, picture in jobs:
         left, right = read_pair(left_path, right_path)
         start = time.perf_counter()
-        disparity = session.predict(left, right, zoom=args.zoom)
+        try:
+            disparity = session.predict(left, right, zoom=args.zoom)
+        except UserError as error:  # too small, or not the size of a static-shape model
+            raise UserError(f"{left_path}: {error}") from None
         latencies.append(time.perf_counter() - start)
         write_disparity(output, disparity)
         if picture is not None:

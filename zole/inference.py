@@ -13,6 +13,11 @@ Zoom (paper eq. 1), ``r`` = ``zoom``: ``D' = (1 / r) down_r(S(up_r(P)))`` where 
 both images to round(r H) x round(r W), ``S`` is the deploy net above at that size and
 ``down_r`` resizes its disparity back to H x W. ``r = 1`` is the plain deploy net.
 
+``predict`` (images) refuses pairs smaller than ``zole.io.MIN_INPUT_SIZE`` (64) pixels per side,
+before or after the zoom: the deploy resize would only enlarge and blur them (see the
+constant). ``predict_tensor`` is the pipeline itself and takes any size (training crops, tests
+of the ONNX graph against it).
+
 Resizing (``resample``) mirrors Caffe's Resample layer (type LINEAR, antialias: true, as in every
 Resample of the release). Caffe samples input x_in = (x_out + 0.5) f - 0.5 with f = in / out
 and normalised triangle weights, clipped at the border; that is PyTorch's bilinear
@@ -32,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from zole.cli import UserError
+from zole.io import check_input_size
 from zole.models.dispnet import INPUT_MULTIPLE
 
 __all__ = ["adapted_size", "resample", "predict_tensor", "predict"]
@@ -71,8 +78,8 @@ def _deploy(model: nn.Module, left: torch.Tensor, right: torch.Tensor) -> torch.
     """Positive disparity B x 1 x H x W of the deploy net; left/right B x 3 x H x W, 0..255."""
     height, width = left.shape[-2:]
     adapted = adapted_size(height, width)
-    img0 = resample(model.preprocess(left), adapted)
-    img1 = resample(model.preprocess(right), adapted)
+    img0 = resample(model.preprocess(left, "left"), adapted)
+    img1 = resample(model.preprocess(right, "right"), adapted)
     flow = model(img0, img1)
     expected = (left.shape[0], 1, adapted[0] // 2, adapted[1] // 2)
     if not isinstance(flow, torch.Tensor) or tuple(flow.shape) != expected:
@@ -86,8 +93,20 @@ def _deploy(model: nn.Module, left: torch.Tensor, right: torch.Tensor) -> torch.
 def _check_zoom(zoom) -> float:
     if isinstance(zoom, bool) or not isinstance(zoom, (int, float)) or not (
             math.isfinite(zoom) and zoom > 0):
-        raise ValueError(f"zoom must be a positive finite number, got {zoom!r}")
+        raise UserError(f"zoom must be a positive finite number, got {zoom!r}")
     return float(zoom)
+
+
+def _zoomed_size(height: int, width: int, zoom: float) -> Tuple[int, int]:
+    """round(r H) x round(r W): what ``up_r`` of eq. (1) makes of an H x W pair."""
+    return max(1, round(zoom * height)), max(1, round(zoom * width))
+
+
+def _check_seen_size(height: int, width: int, zoom: float) -> None:
+    """The pair and, zoomed, what the network sees: at least MIN_INPUT_SIZE per side."""
+    check_input_size(height, width)
+    if zoom != 1.0:
+        check_input_size(*_zoomed_size(height, width, zoom), f"the images zoomed by {zoom:g}")
 
 
 def _check_pair(left: torch.Tensor, right: torch.Tensor, where: str) -> None:
@@ -128,7 +147,7 @@ def predict_tensor(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
             disparity = _deploy(model, left, right)
         else:
             height, width = left.shape[-2:]
-            zoomed = (max(1, round(zoom * height)), max(1, round(zoom * width)))
+            zoomed = _zoomed_size(height, width, zoom)
             fine = _deploy(model, resample(left, zoomed), resample(right, zoomed))
             disparity = resample(fine, (height, width)) * (1.0 / zoom)
     finally:
@@ -153,14 +172,16 @@ def predict(model: nn.Module, left: ArrayOrTensor, right: ArrayOrTensor,
 
     ``left``, ``right``: BGR images of equal size, either numpy uint8 H x W x 3 (-> H x W) or
     N x H x W x 3 (-> N x H x W), or torch uint8/float N x 3 x H x W in 0..255 (-> torch
-    N x H x W on the same device). ``zoom``: see ``predict_tensor``.
+    N x H x W on the same device). ``zoom``: see ``predict_tensor``. Both sides of the pair,
+    zoomed or not, must have at least ``zole.io.MIN_INPUT_SIZE`` (64) pixels (``UserError``).
     """
     if isinstance(left, np.ndarray) and isinstance(right, np.ndarray):
         if left.shape != right.shape:
-            raise ValueError(f"predict: left {left.shape} and right {right.shape} must have the "
+            raise UserError(f"predict: left {left.shape} and right {right.shape} must have the "
                              "same size")
         single = left.ndim == 3
         tensors = (_numpy_to_tensor(left, "left"), _numpy_to_tensor(right, "right"))
+        _check_seen_size(*tensors[0].shape[-2:], _check_zoom(zoom))
         disparity = predict_tensor(model, *tensors, zoom=zoom)[:, 0].cpu().numpy()
         return disparity[0] if single else disparity
     if isinstance(left, torch.Tensor) and isinstance(right, torch.Tensor):
@@ -169,6 +190,7 @@ def predict(model: nn.Module, left: ArrayOrTensor, right: ArrayOrTensor,
                 raise ValueError(f"predict: {label} tensor must be uint8 or floating point "
                                  f"(BGR 0..255), got {image.dtype}")
         _check_pair(left, right, "predict")
+        _check_seen_size(*left.shape[-2:], _check_zoom(zoom))
         return predict_tensor(model, left.float(), right.float(), zoom=zoom)[:, 0]
     raise TypeError(f"predict: left and right must both be numpy arrays or both torch tensors, "
                     f"got {type(left).__name__} and {type(right).__name__}")

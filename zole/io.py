@@ -11,14 +11,18 @@ are NaN in memory. Formats:
 * ``.npy``: a float H x W array, NaN = invalid.
 
 Every error a user can cause (missing file, unreadable image, corrupt header, truncated data,
-values a format cannot hold) raises FileNotFoundError or ValueError naming the file.
+an unknown extension) raises FileNotFoundError or ``zole.cli.UserError`` (a ValueError) naming
+the file; arrays a format cannot hold raise ValueError.
 
-Only OpenCV and numpy: the torch-free deploy runtime (``zole.onnx_runtime``) imports it too.
+Only OpenCV and numpy: the torch-free deploy runtime (``zole.onnx_runtime``) imports it too,
+and takes from here the smallest image the deploy pipeline accepts (``MIN_INPUT_SIZE``).
 """
 import os
 
 import cv2
 import numpy as np
+
+from zole.cli import UserError
 
 KITTI_DISPARITY_SCALE = 256.0  # KITTI devkit: disparity = uint16 value / 256
 _KITTI_MAX_VALUE = np.iinfo(np.uint16).max
@@ -27,6 +31,8 @@ _WHITESPACE = b" \t\r\n"
 
 def _require_file(path: str, what: str) -> str:
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise UserError(f"{what} {path} is a folder, not a file")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{what} not found: {path}")
     return path
@@ -41,7 +47,7 @@ def _next_token(data: bytes, pos: int, path: str, what: str):
     while pos < len(data) and data[pos] not in _WHITESPACE:
         pos += 1
     if start == pos:
-        raise ValueError(f"{path}: corrupt PFM header, missing {what}")
+        raise UserError(f"{path}: corrupt PFM header, missing {what}")
     return data[start:pos], pos
 
 
@@ -52,7 +58,7 @@ def read_pfm(path) -> np.ndarray:
         data = handle.read()
     magic, pos = _next_token(data, 0, path, "'PF'/'Pf' magic")
     if magic not in (b"PF", b"Pf"):
-        raise ValueError(f"{path}: not a PFM file (header starts {data[:8]!r}, "
+        raise UserError(f"{path}: not a PFM file (header starts {data[:8]!r}, "
                          f"expected 'PF' or 'Pf')")
     channels = 3 if magic == b"PF" else 1
     tokens = []
@@ -63,16 +69,16 @@ def read_pfm(path) -> np.ndarray:
         width, height = int(tokens[0]), int(tokens[1])
         scale = float(tokens[2])
     except ValueError:
-        raise ValueError(f"{path}: corrupt PFM header, width/height/scale are "
+        raise UserError(f"{path}: corrupt PFM header, width/height/scale are "
                          f"{tokens[0]!r} {tokens[1]!r} {tokens[2]!r}") from None
     if width <= 0 or height <= 0 or scale == 0.0 or not np.isfinite(scale):
-        raise ValueError(f"{path}: corrupt PFM header, width {width}, height {height}, "
+        raise UserError(f"{path}: corrupt PFM header, width {width}, height {height}, "
                          f"scale {scale} (need positive sizes and a non-zero scale)")
     pos += 1  # exactly one whitespace byte separates the scale from the raster
     count = width * height * channels
     available = len(data) - pos
     if available < 4 * count:
-        raise ValueError(f"{path}: truncated PFM data, {available} bytes for a "
+        raise UserError(f"{path}: truncated PFM data, {available} bytes for a "
                          f"{width}x{height}x{channels} float32 raster ({4 * count} bytes)")
     dtype = "<f4" if scale < 0 else ">f4"
     raster = np.frombuffer(data, dtype=dtype, count=count, offset=pos)
@@ -110,9 +116,9 @@ def read_kitti_disparity(path) -> np.ndarray:
     path = _require_file(path, "disparity PNG")
     raw = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None:
-        raise ValueError(f"{path}: OpenCV cannot read this file as an image")
+        raise UserError(f"{path}: OpenCV cannot read this file as an image")
     if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"{path}: a KITTI disparity PNG is single-channel uint16, got "
+        raise UserError(f"{path}: a KITTI disparity PNG is single-channel uint16, got "
                          f"{raw.dtype} with shape {raw.shape}")
     disp = raw.astype(np.float32) / KITTI_DISPARITY_SCALE
     disp[raw == 0] = np.nan
@@ -156,7 +162,7 @@ def read_disparity(path) -> np.ndarray:
     if extension == ".pfm":
         disp = read_pfm(path)
         if disp.ndim != 2:
-            raise ValueError(f"{path}: disparity PFM must have 1 channel ('Pf'), got "
+            raise UserError(f"{path}: disparity PFM must have 1 channel ('Pf'), got "
                              f"shape {disp.shape}")
     elif extension == ".png":
         disp = read_kitti_disparity(path)
@@ -165,13 +171,13 @@ def read_disparity(path) -> np.ndarray:
         try:
             disp = np.load(path, allow_pickle=False)
         except ValueError as error:
-            raise ValueError(f"{path}: not a readable .npy array ({error})") from None
+            raise UserError(f"{path}: not a readable .npy array ({error})") from None
         if disp.ndim != 2 or not np.issubdtype(disp.dtype, np.floating):
-            raise ValueError(f"{path}: disparity .npy must be a float H x W array, got "
+            raise UserError(f"{path}: disparity .npy must be a float H x W array, got "
                              f"{disp.dtype} with shape {disp.shape}")
         disp = disp.astype(np.float32)
     else:
-        raise ValueError(f"{path}: unknown disparity format {extension!r} "
+        raise UserError(f"{path}: unknown disparity format {extension!r} "
                          f"(expected .pfm, .png or .npy)")
     disp = np.array(disp, dtype=np.float32)
     disp[~np.isfinite(disp)] = np.nan
@@ -192,20 +198,50 @@ def write_disparity(path, array) -> None:
     elif extension == ".npy":
         np.save(path, array.astype(np.float32), allow_pickle=False)
     else:
-        raise ValueError(f"{path}: unknown disparity format {extension!r} "
+        raise UserError(f"{path}: unknown disparity format {extension!r} "
                          f"(expected .pfm, .png or .npy)")
 
 
 # ----------------------------------------------------------------------------- images
+
+# The smallest side, in pixels, of an image the deploy pipeline accepts (zole.inference.predict,
+# zole.onnx_runtime.StereoSession.predict, tools/infer_onnx.py). DispNetC halves the resolution
+# six times (conv1 .. conv6: 1/64), so the deploy net resizes every image to ceil(H/64) 64 x
+# ceil(W/64) 64. From 64 px on, that resize enlarges by less than 2x (1.97x at 65 px, 1x at
+# every multiple of 64); below, by 64/H without bound (2x at 32 px, 8x at 8 px, 64x at 1 px),
+# and the network sees an interpolated blur whose 1/64 bottleneck is a single cell. Equal to
+# zole.models.dispnet.INPUT_MULTIPLE (a test checks it; this module must not import torch).
+MIN_INPUT_SIZE = 64
+
+
+def check_input_size(height: int, width: int, what: str = "the images") -> None:
+    """``UserError`` unless both sides are at least ``MIN_INPUT_SIZE`` pixels."""
+    if height < MIN_INPUT_SIZE or width < MIN_INPUT_SIZE:
+        raise UserError(f"{what} are {width}x{height} (W x H); DispNetC needs at least "
+                        f"{MIN_INPUT_SIZE} px per side (it downsamples {MIN_INPUT_SIZE}x, so "
+                        "smaller images would only be enlarged and blurred)")
+
+
+def quiet_opencv_logging() -> None:
+    """Silence OpenCV's own log (its decoder warnings on stderr): zole's errors name the file,
+    and stderr stays one line. ``cv2.utils.logging.setLogLevel`` in recent OpenCV,
+    ``cv2.setLogLevel`` up to 4.12; an OpenCV with neither keeps its log (nothing breaks)."""
+    logging = getattr(getattr(cv2, "utils", None), "logging", None)
+    for module in (logging, cv2):
+        set_level = getattr(module, "setLogLevel", None)
+        if callable(set_level):
+            set_level(getattr(module, "LOG_LEVEL_SILENT", 0))
+            return
+
 
 def imwrite(path: str, image: np.ndarray) -> None:
     """cv2.imwrite that raises ValueError naming the file instead of returning False."""
     try:
         ok = cv2.imwrite(path, image)
     except cv2.error as error:
-        raise ValueError(f"{path}: OpenCV cannot write this image ({error})") from None
+        raise UserError(f"{path}: OpenCV cannot write this image ({error})") from None
     if not ok:
-        raise ValueError(f"{path}: OpenCV failed to write the image (check the extension "
+        raise UserError(f"{path}: OpenCV failed to write the image (check the extension "
                          f"and that the folder exists)")
 
 
@@ -214,7 +250,7 @@ def read_image(path) -> np.ndarray:
     path = _require_file(path, "image")
     image = cv2.imread(path, cv2.IMREAD_COLOR)
     if image is None:
-        raise ValueError(f"{path}: OpenCV cannot read this file as an image")
+        raise UserError(f"{path}: OpenCV cannot read this file as an image")
     return image
 
 
@@ -233,7 +269,7 @@ def read_pair(left_path, right_path):
     left = read_image(left_path)
     right = read_image(right_path)
     if left.shape != right.shape:
-        raise ValueError(f"stereo pair size mismatch: {os.fspath(left_path)} is "
+        raise UserError(f"stereo pair size mismatch: {os.fspath(left_path)} is "
                          f"{left.shape[1]}x{left.shape[0]}, {os.fspath(right_path)} is "
                          f"{right.shape[1]}x{right.shape[0]} (W x H)")
     return left, right

@@ -21,6 +21,11 @@ refuses it with a message that says so.
 per-channel mean (JSON, BGR, 0..1 units), the checkpoint provenance (JSON), the layout above
 and the quantisation.
 
+Images must be at least ``zole.io.MIN_INPUT_SIZE`` (64) pixels per side in ``predict`` (the
+size DispNetC can see; ``run`` is the bare graph and takes any size). In folders, pairs are
+matched by file name without extension; two images of one folder with the same name (``a.png``
+and ``a.PNG``) are refused, not one of them silently dropped.
+
 Disparity files (``write_disparity``): ``.pfm`` float32 (rows bottom-up, little-endian), ``.npy``
 float32, ``.png`` 16-bit KITTI style: value = round(256 d), clipped to 1..65535 so that every
 pixel reads back valid (0 is KITTI's "invalid"; negative predictions are stored as 1/256 px).
@@ -38,8 +43,9 @@ import numpy as np
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
 
-from zole.io import (KITTI_DISPARITY_SCALE, colorize_disparity, imwrite, read_image, read_pair,
-                     write_pfm as _write_pfm)
+from zole.cli import UserError
+from zole.io import (KITTI_DISPARITY_SCALE, MIN_INPUT_SIZE, check_input_size, colorize_disparity,
+                     imwrite, read_image, read_pair, write_pfm as _write_pfm)
 
 __all__ = [
     "DEPLOY_INPUTS", "DEPLOY_OUTPUT", "RAW_INPUTS", "RAW_OUTPUT", "GRAPH_DEPLOY", "GRAPH_RAW",
@@ -47,7 +53,7 @@ __all__ = [
     "META_QUANTIZATION", "DEPLOY_LAYOUT", "RAW_LAYOUT", "KITTI_DISPARITY_SCALE",
     "OnnxModelError", "StereoSession", "session_options", "read_image", "read_pair",
     "find_pairs", "write_disparity", "write_pfm", "write_kitti_png", "colorize_disparity",
-    "write_colorized", "DISPARITY_WRITERS", "IMAGE_SUFFIXES",
+    "write_colorized", "DISPARITY_WRITERS", "IMAGE_SUFFIXES", "MIN_INPUT_SIZE",
 ]
 
 DEPLOY_INPUTS = ("left", "right")
@@ -80,7 +86,7 @@ _LOAD_ERRORS = (ort_state.InvalidProtobuf, ort_state.InvalidGraph, ort_state.Fai
                 ort_state.RuntimeException)
 
 
-class OnnxModelError(ValueError):
+class OnnxModelError(UserError):
     """A file that is not a zole deploy model onnxruntime can run."""
 
 
@@ -95,7 +101,7 @@ def session_options(threads: Optional[int] = None, profile: Optional[str] = None
     options.inter_op_num_threads = 1
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-            raise ValueError(f"threads must be a positive integer, got {threads!r}")
+            raise UserError(f"threads must be a positive integer, got {threads!r}")
         options.intra_op_num_threads = threads
     if profile is not None:
         options.enable_profiling = True
@@ -163,7 +169,7 @@ class StereoSession:
         fixed_h, fixed_w = self.input_shape[1], self.input_shape[2]
         if (isinstance(fixed_h, int) and fixed_h != height) or (
                 isinstance(fixed_w, int) and fixed_w != width):
-            raise ValueError(f"{self.path} was exported for {fixed_h} x {fixed_w} (H x W) images "
+            raise UserError(f"{self.path} was exported for {fixed_h} x {fixed_w} (H x W) images "
                              f"only (static shape), got {height} x {width}; export it without "
                              "--height/--width for any size")
 
@@ -172,7 +178,7 @@ class StereoSession:
         _check_image(left, "left")
         _check_image(right, "right")
         if left.shape != right.shape:
-            raise ValueError(f"left {left.shape[1]}x{left.shape[0]} and right "
+            raise UserError(f"left {left.shape[1]}x{left.shape[0]} and right "
                              f"{right.shape[1]}x{right.shape[0]} (W x H) must have the same size")
         self._check_size(left.shape[0], left.shape[1])
         feed = {DEPLOY_INPUTS[0]: np.ascontiguousarray(left)[None],
@@ -182,15 +188,18 @@ class StereoSession:
     def predict(self, left: np.ndarray, right: np.ndarray, zoom: float = 1.0) -> np.ndarray:
         """Positive float32 disparity H x W of ``left``; ``zoom`` = r != 1 is test-time zoom:
         both views resized by r (cv2 INTER_LINEAR), run, the disparity resized back and
-        divided by r (the paper's eq. 1 with OpenCV resizing)."""
+        divided by r (the paper's eq. 1 with OpenCV resizing). Both the pair and, zoomed, what
+        the network gets must have ``MIN_INPUT_SIZE`` pixels per side (``UserError``)."""
         if isinstance(zoom, bool) or not isinstance(zoom, (int, float)) or not (
                 math.isfinite(zoom) and zoom > 0):
-            raise ValueError(f"zoom must be a positive finite number, got {zoom!r}")
-        if zoom == 1:
-            return self.run(left, right)
+            raise UserError(f"zoom must be a positive finite number, got {zoom!r}")
         _check_image(left, "left")
         height, width = left.shape[:2]
+        check_input_size(height, width)
+        if zoom == 1:
+            return self.run(left, right)
         zoomed = (max(1, round(zoom * width)), max(1, round(zoom * height)))  # cv2: (W, H)
+        check_input_size(zoomed[1], zoomed[0], f"the images zoomed by {zoom:g}")
         fine = self.run(cv2.resize(left, zoomed, interpolation=cv2.INTER_LINEAR),
                         cv2.resize(right, zoomed, interpolation=cv2.INTER_LINEAR))
         back = cv2.resize(fine, (width, height), interpolation=cv2.INTER_LINEAR)
@@ -215,11 +224,24 @@ class StereoSession:
 
 
 # -- images and pairs -------------------------------------------------------------------------
+def _unique(named: List[Tuple[str, Path]], where: str) -> Dict[str, Path]:
+    """name -> path; two images with one name would pair (or write) only one: refused."""
+    found: Dict[str, Path] = {}
+    for name, path in named:
+        if name in found:
+            raise UserError(f"{where}: {found[name].name} and {path.name} have the same name "
+                            f"{name!r} (pairs are matched by name without extension); keep one")
+        found[name] = path
+    return found
+
+
 def _images(folder: Path) -> Dict[str, Path]:
+    if folder.exists() and not folder.is_dir():
+        raise UserError(f"{folder} is a file, not an image folder")
     if not folder.is_dir():
         raise FileNotFoundError(f"image folder not found: {folder}")
-    return {path.stem: path for path in sorted(folder.iterdir())
-            if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES}
+    return _unique([(path.stem, path) for path in sorted(folder.iterdir())
+                    if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES], str(folder))
 
 
 def _match(lefts: Dict[str, Path], rights: Dict[str, Path], where: str
@@ -227,9 +249,9 @@ def _match(lefts: Dict[str, Path], rights: Dict[str, Path], where: str
     unmatched = sorted(set(lefts) ^ set(rights))
     if unmatched:
         shown = ", ".join(unmatched[:5]) + (" ..." if len(unmatched) > 5 else "")
-        raise ValueError(f"{where}: {len(unmatched)} image(s) without their other view: {shown}")
+        raise UserError(f"{where}: {len(unmatched)} image(s) without their other view: {shown}")
     if not lefts:
-        raise ValueError(f"{where}: no stereo pairs found (image extensions: "
+        raise UserError(f"{where}: no stereo pairs found (image extensions: "
                          f"{', '.join(IMAGE_SUFFIXES)})")
     return [(name, lefts[name], rights[name]) for name in sorted(lefts)]
 
@@ -243,17 +265,20 @@ def find_pairs(left_dir=None, right_dir=None, pairs_dir=None) -> List[Tuple[str,
     """
     if pairs_dir is not None:
         if left_dir is not None or right_dir is not None:
-            raise ValueError("give either a pairs folder or left and right folders, not both")
+            raise UserError("give either a pairs folder or left and right folders, not both")
         pairs_dir = Path(pairs_dir)
         if (pairs_dir / "left").is_dir() and (pairs_dir / "right").is_dir():
             return _match(_images(pairs_dir / "left"), _images(pairs_dir / "right"),
                           str(pairs_dir))
         images = _images(pairs_dir)
-        lefts = {stem[:-2]: path for stem, path in images.items() if stem[-2:] in ("_L", "_l")}
-        rights = {stem[:-2]: path for stem, path in images.items() if stem[-2:] in ("_R", "_r")}
-        return _match(lefts, rights, f"{pairs_dir} (NAME_L / NAME_R files)")
+        where = f"{pairs_dir} (NAME_L / NAME_R files)"
+        lefts = _unique([(stem[:-2], path) for stem, path in images.items()
+                         if stem[-2:] in ("_L", "_l")], where)
+        rights = _unique([(stem[:-2], path) for stem, path in images.items()
+                          if stem[-2:] in ("_R", "_r")], where)
+        return _match(lefts, rights, where)
     if left_dir is None or right_dir is None:
-        raise ValueError("folder mode needs both a left and a right folder (or a pairs folder)")
+        raise UserError("folder mode needs both a left and a right folder (or a pairs folder)")
     return _match(_images(Path(left_dir)), _images(Path(right_dir)),
                   f"{left_dir} and {right_dir}")
 
@@ -293,7 +318,7 @@ def write_disparity(path, disp: np.ndarray) -> None:
     path = os.fspath(path)
     suffix = os.path.splitext(path)[1].lower()
     if suffix not in DISPARITY_WRITERS:
-        raise ValueError(f"{path}: unknown disparity format {suffix!r} (expected "
+        raise UserError(f"{path}: unknown disparity format {suffix!r} (expected "
                          f"{', '.join(DISPARITY_WRITERS)})")
     folder = os.path.dirname(path) or "."
     if not os.path.isdir(folder):

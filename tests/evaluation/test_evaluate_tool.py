@@ -131,3 +131,33 @@ def test_user_errors_end_in_one_line_and_exit_code_2(main, tiny_checkpoint, tmp_
     assert code == 2
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
+
+
+@pytest.mark.parametrize("make_argv, message", [
+    (lambda d, root: ["--output", str(d / "metrics.txt")],
+     "--output {d}/metrics.txt is a file, not a folder"),
+    (lambda d, root: ["--save-disparity", str(d / "metrics.txt" / "pfm")],
+     "metrics.txt is a file"),
+    (lambda d, root: ["--dataset", "folder", "--root", str(root), "--save-disparity",
+                      str(root / "disp")], "--save-disparity {root}/disp is inside --root {root}"),
+    (lambda d, root: ["--dataset", "folder", "--root", str(root), "--output", str(root)],
+     "--output {root} is inside --root"),
+    (lambda d, root: ["--num-pairs", "0"], "--num-pairs must be >= 1, got 0"),
+])
+def test_outputs_are_checked_before_the_evaluation(main, folder_tree, tmp_path, capsys,
+                                                   monkeypatch, make_argv, message):
+    """A bad --output or --save-disparity fails at once, not after the evaluation."""
+    root, _ = folder_tree
+    (tmp_path / "metrics.txt").write_text("keep")
+    ground_truth = {path: path.read_bytes() for path in sorted(root.rglob("*")) if path.is_file()}
+    evaluated = []
+    monkeypatch.setitem(main.__globals__, "evaluate", lambda *a, **k: evaluated.append(a))
+    code, stdout, stderr = _run_in_process(main, ["--baseline", "sgbm", "--no-progress"]
+                                           + make_argv(tmp_path, root), capsys)
+    assert code == 2 and not evaluated
+    lines = stderr.strip().splitlines()
+    expected = message.format(d=tmp_path, root=root)
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], lines
+    assert {path: path.read_bytes() for path in sorted(root.rglob("*")) if path.is_file()} \
+        == ground_truth
+    assert (tmp_path / "metrics.txt").read_text() == "keep"

@@ -1,14 +1,17 @@
 """zole.inference: the deploy pipeline, zoom (paper eq. 1), input handling and errors."""
 import math
+import re
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
+from zole.cli import UserError
 from zole.inference import adapted_size, predict, predict_tensor, resample
+from zole.io import MIN_INPUT_SIZE
 from zole.models import DispNetC, DispNetS
-from zole.models.dispnet import preprocess
+from zole.models.dispnet import INPUT_MULTIPLE, preprocess
 
 
 def caffe_resample_reference(image: np.ndarray, out_h: int, out_w: int) -> np.ndarray:
@@ -65,7 +68,7 @@ class ConstantNet(nn.Module):
         self.register_buffer("mean", torch.full((1, 3, 1, 1), 0.5))
         self.seen = []
 
-    def preprocess(self, bgr):
+    def preprocess(self, bgr, view=None):
         return preprocess(bgr, self.mean)
 
     def forward(self, img0, img1):
@@ -201,3 +204,34 @@ def test_clear_errors(small_model):
     for zoom in (0, -1.5, math.nan, math.inf, True):
         with pytest.raises(ValueError, match="zoom"):
             predict(small_model, a, a, zoom=zoom)
+
+
+# -- the smallest input ------------------------------------------------------------------------
+def test_the_minimum_size_is_the_networks_downsampling():
+    assert MIN_INPUT_SIZE == INPUT_MULTIPLE == 64
+    # from 64 px on, the deploy resize enlarges by less than 2x; below, by 64 / H
+    assert max(adapted_size(h, h)[0] / h for h in range(MIN_INPUT_SIZE, 1000)) < 2
+    assert adapted_size(8, 8)[0] / 8 == 8
+
+
+@pytest.mark.parametrize("size, zoom, message", [
+    ((1, 1), 1.0, "the images are 1x1 (W x H); DispNetC needs at least 64 px per side"),
+    ((8, 8), 1.0, "the images are 8x8"),
+    ((64, 40), 1.0, "the images are 40x64"),
+    ((8, 8), 10.0, "the images are 8x8"),
+    ((100, 90), 0.5, "the images zoomed by 0.5 are 45x50"),
+])
+def test_predict_refuses_images_below_the_minimum(small_model, size, zoom, message):
+    image = images((*size, 3), 0)
+    with pytest.raises(UserError, match=re.escape(message)):
+        predict(small_model, image, image, zoom=zoom)
+    tensor = torch.from_numpy(image).permute(2, 0, 1)[None]
+    with pytest.raises(UserError, match=re.escape(message)):
+        predict(small_model, tensor, tensor, zoom=zoom)
+    # predict_tensor is the pipeline itself (training crops, graph tests): any size
+    assert predict_tensor(small_model, tensor.float(), tensor.float()).shape == (1, 1, *size)
+
+
+def test_predict_takes_the_minimum(small_model):
+    image = images((MIN_INPUT_SIZE, MIN_INPUT_SIZE, 3), 1)
+    assert predict(small_model, image, image).shape == (MIN_INPUT_SIZE, MIN_INPUT_SIZE)

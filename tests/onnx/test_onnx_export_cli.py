@@ -29,17 +29,18 @@ def checkpoint(tmp_path):
 
 
 def test_exports_deploy_raw_and_static(main, checkpoint, tmp_path, capsys):
-    assert main(["--checkpoint", str(checkpoint), "--output", str(tmp_path / "d.onnx")]) == 0
-    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'd.onnx'}"
-    assert StereoSession(tmp_path / "d.onnx").config()["provenance"]["exported_from"] == "m.pt"
+    output = tmp_path / "new" / "d.onnx"  # the folder is made
+    assert main(["--checkpoint", str(checkpoint), "--output", str(output)]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {output}"
+    assert StereoSession(output).config()["provenance"]["exported_from"] == "m.pt"
     assert main(["--checkpoint", str(checkpoint), "--output", str(tmp_path / "r.onnx"), "--raw",
                  "--opset", "17", "--height", "64", "--width", "128"]) == 0
     proto = onnx.load(str(tmp_path / "r.onnx"))
     dims = [d.dim_value for d in proto.graph.input[0].type.tensor_type.shape.dim]
     assert dims == [1, 3, 64, 128] and proto.opset_import[0].version == 17
     assert main(["--checkpoint", str(checkpoint), "--output", str(tmp_path / "s.onnx"),
-                 "--height", "50", "--width", "70"]) == 0
-    assert StereoSession(tmp_path / "s.onnx").input_shape == [1, 50, 70, 3]
+                 "--height", "64", "--width", "70"]) == 0
+    assert StereoSession(tmp_path / "s.onnx").input_shape == [1, 64, 70, 3]
 
 
 def test_user_errors_in_process(main, checkpoint, tmp_path, capsys, monkeypatch):
@@ -52,14 +53,25 @@ def test_user_errors_in_process(main, checkpoint, tmp_path, capsys, monkeypatch)
          "give both --height and --width"),
         (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"), "--raw",
           "--height", "60", "--width", "64"], "multiples of 64; got 60 x 64"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"),
+          "--height", "50", "--width", "70"], "takes images of at least 64 px per side"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"),
+          "--quantize", "int8", "--calibration-pairs", "0"], "--calibration-pairs must be >= 1"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path)],
+         f"--output {tmp_path} is a folder; give a file name"),
+        (["--checkpoint", str(checkpoint), "--output", str(checkpoint / "a.onnx")],
+         f"{checkpoint} is a file, not a folder"),
+        (["--checkpoint", str(checkpoint), "--output", str(checkpoint)],
+         f"--output {checkpoint} is --checkpoint {checkpoint}: the output would overwrite"),
     ]
+    before = checkpoint.read_bytes()
     for argv, message in cases:
         with pytest.raises(SystemExit) as exit_info:
             run_cli(main, argv)
         assert exit_info.value.code == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
-    assert not (tmp_path / "a.onnx").exists()
+    assert not (tmp_path / "a.onnx").exists() and checkpoint.read_bytes() == before
 
 
 def test_script_entry_point(tmp_path, capsys, monkeypatch):

@@ -1,7 +1,9 @@
 """zole.onnx_runtime: the torch-free session, pairing of folders and the disparity writers
 (read back with zole.io's readers)."""
+import re
 import subprocess
 import sys
+import types
 
 import cv2
 import numpy as np
@@ -10,7 +12,9 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
-from zole.io import KITTI_DISPARITY_SCALE, read_kitti_disparity, read_pfm
+import zole.io
+from zole.cli import UserError
+from zole.io import KITTI_DISPARITY_SCALE, MIN_INPUT_SIZE, read_kitti_disparity, read_pfm
 from zole.models import build_model
 from zole.onnx.export import export_onnx
 from zole.onnx_runtime import OnnxModelError, StereoSession, find_pairs, write_disparity
@@ -87,13 +91,13 @@ def test_find_pairs(tmp_path):
 def test_zoom_is_resize_run_resize_back(deploy_model):
     session = StereoSession(deploy_model, threads=1)
     rng = np.random.default_rng(1)
-    left = cv2.resize(rng.integers(0, 256, (20, 30, 3), dtype=np.uint8), (90, 60))
+    left = cv2.resize(rng.integers(0, 256, (22, 32, 3), dtype=np.uint8), (96, 66))
     right = np.ascontiguousarray(np.roll(left, -3, axis=1))
-    zoomed = [cv2.resize(view, (135, 90), interpolation=cv2.INTER_LINEAR)
+    zoomed = [cv2.resize(view, (144, 99), interpolation=cv2.INTER_LINEAR)
               for view in (left, right)]
-    expected = cv2.resize(session.run(*zoomed), (90, 60), interpolation=cv2.INTER_LINEAR) / 1.5
+    expected = cv2.resize(session.run(*zoomed), (96, 66), interpolation=cv2.INTER_LINEAR) / 1.5
     got = session.predict(left, right, zoom=1.5)
-    assert got.shape == (60, 90) and got.dtype == np.float32
+    assert got.shape == (66, 96) and got.dtype == np.float32
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
     assert not np.allclose(got, session.predict(left, right))
     with pytest.raises(ValueError, match="zoom must be a positive finite number"):
@@ -124,3 +128,57 @@ def test_session_refuses_bad_models_and_inputs(tmp_path, deploy_model):
         session.run(image.astype(np.float32), image)
     with pytest.raises(ValueError, match="threads must be a positive integer"):
         StereoSession(deploy_model, threads=0)
+
+
+@pytest.mark.parametrize("size, zoom, message", [
+    ((1, 1), 1.0, "the images are 1x1 (W x H); DispNetC needs at least 64 px per side"),
+    ((8, 8), 1.0, "the images are 8x8"),
+    ((63, 200), 1.0, "the images are 200x63"),
+    ((8, 8), 8.0, "the images are 8x8"),  # zooming a tiny pair up does not make it usable
+    ((100, 120), 0.5, "the images zoomed by 0.5 are 60x50"),
+])
+def test_predict_refuses_images_below_the_minimum(deploy_model, size, zoom, message):
+    session = StereoSession(deploy_model, threads=1)
+    image = np.zeros((*size, 3), np.uint8)
+    with pytest.raises(UserError, match=re.escape(message)):
+        session.predict(image, image, zoom=zoom)
+    smallest = np.zeros((MIN_INPUT_SIZE, MIN_INPUT_SIZE, 3), np.uint8)
+    assert session.predict(smallest, smallest).shape == (MIN_INPUT_SIZE, MIN_INPUT_SIZE)
+    assert session.run(image, image).shape == size  # the bare graph takes any size
+
+
+def test_find_pairs_refuses_two_images_with_one_name(tmp_path):
+    _touch_images(tmp_path / "left", ["a.png", "a.PNG", "b.png"])
+    _touch_images(tmp_path / "right", ["a.png", "b.png"])
+    with pytest.raises(UserError, match="a.PNG and a.png have the same name 'a'"):
+        find_pairs(tmp_path / "left", tmp_path / "right")
+    _touch_images(tmp_path / "pairs", ["s_L.png", "s_l.jpg", "s_R.png"])
+    with pytest.raises(UserError, match="s_L.png and s_l.jpg have the same name 's'"):
+        find_pairs(pairs_dir=tmp_path / "pairs")
+    (tmp_path / "file.png").write_bytes(b"")
+    with pytest.raises(UserError, match="file.png is a file, not an image folder"):
+        find_pairs(tmp_path / "file.png", tmp_path / "right")
+
+
+class _Recorder:
+    def __init__(self):
+        self.levels = []
+
+    def setLogLevel(self, level):  # noqa: N802 (OpenCV's name)
+        self.levels.append(level)
+
+
+@pytest.mark.parametrize("layout", ["utils.logging", "cv2.setLogLevel", "neither"])
+def test_quiet_opencv_logging_works_on_every_opencv(monkeypatch, layout):
+    """OpenCV up to 4.12 has cv2.setLogLevel, later ones cv2.utils.logging.setLogLevel only;
+    tools/infer_onnx.py crashed on the latter."""
+    fake_cv2 = types.SimpleNamespace(utils=types.SimpleNamespace())
+    recorder = _Recorder()
+    if layout == "utils.logging":
+        recorder.LOG_LEVEL_SILENT = 0
+        fake_cv2.utils.logging = recorder
+    elif layout == "cv2.setLogLevel":
+        fake_cv2.setLogLevel = recorder.setLogLevel
+    monkeypatch.setattr(zole.io, "cv2", fake_cv2)
+    zole.io.quiet_opencv_logging()
+    assert recorder.levels == ([] if layout == "neither" else [0])
