@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q tests
 
 demo: $(STAMP)
-	$(PY) tools/train_zole.py
+	$(PY) tools/train_zole.py --overwrite
 	$(PY) tools/export_onnx.py --checkpoint runs/zole/best.pt --output runs/zole/zole.onnx
 	$(PY) tools/make_pairs.py --dataset phone --split test --count 2 --output runs/phone_pairs
 	$(PY) tools/infer_onnx.py --model runs/zole/zole.onnx --left-dir runs/phone_pairs/left \

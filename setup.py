@@ -5,9 +5,9 @@
                                 on a machine without PyTorch)
     pip install 'zole[train]'   everything: training, evaluation, Caffe and ONNX conversion
 
-One distribution with an extra rather than two: the runtime is three modules (zole.onnx_runtime,
-zole.io, zole.cli) of the same package, a second distribution would ship them twice or split
-the package, and the extra keeps one version number for both. The ranges here are loose;
+One distribution with an extra rather than two: the runtime is four modules (zole.onnx_runtime,
+zole.zoom, zole.io, zole.cli) of the same package, a second distribution would ship them twice
+or split the package, and the extra keeps one version number for both. The ranges here are loose;
 requirements.txt pins the project's own machines.
 """
 import ast

@@ -21,7 +21,7 @@ import time
 
 import torch
 
-import layers.graph_laplacian as graph_laplacian_module
+from layers.graph_laplacian import resolve_backend
 from layers import graph_laplacian_loss
 from zole.checkpoint import load_checkpoint
 from zole.inference import predict_tensor
@@ -89,7 +89,7 @@ def main():
     is_target = ~batch["is_synthetic"]
     left, right = batch["left"][is_target], batch["right"][is_target]
     # The graph term with the layer's CPU loops (numba) and with its torch sweeps, alternating.
-    paths = [True, False] if graph_laplacian_module._CPU_KERNELS else [False]
+    paths = ["numba", "torch"] if resolve_backend("auto", left.device) == "numba" else ["torch"]
     zoom_times, graph_times = [], {path: [] for path in paths}
     for it in range(args.iterations + 1):
         began = time.perf_counter()
@@ -99,12 +99,10 @@ def main():
         if it:
             zoom_times.append(middle - began)
         for path in paths:
-            graph_laplacian_module._CPU_KERNELS = path
             began_graph = time.perf_counter()
-            graph_laplacian_loss(current, left, current.detach(), fine).backward()
+            graph_laplacian_loss(current, left, current.detach(), fine, backend=path).backward()
             if it:
                 graph_times[path].append(time.perf_counter() - began_graph)
-    graph_laplacian_module._CPU_KERNELS = paths[0]
     print(f"DispNetC width {model.width}, batch {args.batch} of {args.crop}x{args.crop} "
           f"(zole: half target pairs), median of {args.iterations} iterations, {torch.get_num_threads()} threads")
     print(f"{'mode':<14}{'s/iteration':>12}")
@@ -112,7 +110,7 @@ def main():
         print(f"{mode:<14}{seconds:>12.3f}")
     print(f"{'  zoom forward':<14}{statistics.median(zoom_times):>12.3f}")
     for path, seconds in graph_times.items():
-        name = "CPU loops" if path else "torch sweeps"
+        name = "CPU loops" if path == "numba" else "torch sweeps"
         print(f"{'  graph f+b':<14}{statistics.median(seconds):>12.3f}  ({name})")
     for mode, note in (("zole-s", "the zoomed forward alone: the floor"), ("zole", "target <= 1.5")):
         print(f"ratio {mode} / dispnetc-80: {rows[mode] / rows['dispnetc-80']:.2f} ({note}); "

@@ -1,7 +1,8 @@
 """GraphLaplacianLayer cost against a DispNetC-encoder yardstick at Zoom and Learn's training batch.
 
     .venv/bin/python benchmarks/graph_laplacian_bench.py [--repeats 5] [--threads 1] [--quick] [--device cpu]
-        [--torch-sweeps]
+        [--backend auto]
+    .venv/bin/python benchmarks/graph_laplacian_bench.py --compare-backends [--model] [--quick] ...
 
 Target (the layer's specification): graph building + forward + backward for a 6 x 1 x 640 x 640
 batch (6144 graphs of 400 vertices) <= 10 % of the yardstick's forward + backward on the same
@@ -28,6 +29,12 @@ high-water mark, reset before the run; CPU), or
 ``torch.cuda.max_memory_allocated`` above the inputs (CUDA). The machine may be shared: compare
 ratios within one run, not figures across runs. The default of one thread gives steadier
 per-core figures there (OpenMP fork/join per operation stalls when the other core is busy).
+
+``--compare-backends`` times the layer's fast backends against each other instead (forward +
+backward, median CPU and wall time, rounds alternating the backends) on a CPU training batch's
+target crops (2 x 1 x 256^2: 288 patches) and on the training batch (6144 patches), synthetic
+scenes or, with ``--model``, the training's own inputs: the shipped model's prediction S on
+PhoneStereo crops as pred and curr, its zoomed prediction (eq. 1, r = 1.5) as fine.
 """
 import argparse
 import os
@@ -42,8 +49,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from _timing import median_time
-import layers.graph_laplacian as graph_laplacian_module
-from layers.graph_laplacian import graph_laplacian_loss, graph_laplacian_reference
+from layers.graph_laplacian import BACKENDS, graph_laplacian_loss, graph_laplacian_reference, resolve_backend
 from zole.config import ZoleConfig
 from zole.models.dispnet import LEAKY_SLOPE, DispNetC
 
@@ -143,14 +149,14 @@ def _shape_text(tensor):
     return "x".join(str(d) for d in tensor.shape)
 
 
-def _graph_fwd(inputs):
+def _graph_fwd(inputs, backend):
     with torch.no_grad():
-        graph_laplacian_loss(*inputs)
+        graph_laplacian_loss(*inputs, backend=backend)
 
 
-def _graph_fwd_bwd(inputs):
+def _graph_fwd_bwd(inputs, backend):
     pred = inputs[0].detach().requires_grad_(True)
-    graph_laplacian_loss(pred, *inputs[1:]).backward()
+    graph_laplacian_loss(pred, *inputs[1:], backend=backend).backward()
 
 
 def _yardstick_fwd(model, left, right):
@@ -172,14 +178,13 @@ def _rss_kib(field):
     raise RuntimeError(f"/proc/self/status has no {field}")
 
 
-def _measure_memory_child(path, case, threads, cpu_kernels):
+def _measure_memory_child(path, case, threads, backend):
     """Run in a fresh process: growth of the resident set (MB) during one forward + backward.
 
     The high-water mark is reset first (Linux clear_refs 5), so the peaks of importing torch and
     loading the inputs do not hide the run's own.
     """
     torch.set_num_threads(threads)
-    graph_laplacian_module._CPU_KERNELS = cpu_kernels
     inputs = torch.load(path, weights_only=True)
     model = EncoderYardstick() if case == "yardstick" else None
     with open("/proc/self/clear_refs", "w") as clear_refs:
@@ -188,11 +193,11 @@ def _measure_memory_child(path, case, threads, cpu_kernels):
     if model is not None:
         _yardstick_fwd_bwd(model, *inputs)
     else:
-        _graph_fwd_bwd(inputs)
+        _graph_fwd_bwd(inputs, backend)
     print((_rss_kib("VmHWM") - start) / 1024.0)
 
 
-def _peak_extra_mb(case, inputs, device):
+def _peak_extra_mb(case, inputs, device, backend):
     if device.type == "cuda":
         model = EncoderYardstick().to(device) if case == "yardstick" else None
         torch.cuda.synchronize()
@@ -201,14 +206,14 @@ def _peak_extra_mb(case, inputs, device):
         if model is not None:
             _yardstick_fwd_bwd(model, *inputs)
         else:
-            _graph_fwd_bwd(inputs)
+            _graph_fwd_bwd(inputs, backend)
         torch.cuda.synchronize()
         return (torch.cuda.max_memory_allocated() - base) / 2**20
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "inputs.pt")
         torch.save(tuple(t.cpu() for t in inputs), path)
         command = [sys.executable, os.path.abspath(__file__), "--memory-child", path, case,
-                   str(torch.get_num_threads()), str(int(graph_laplacian_module._CPU_KERNELS))]
+                   str(torch.get_num_threads()), backend]
         result = subprocess.run(command, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"memory measurement of {case} failed:\n{result.stderr}")
@@ -223,7 +228,7 @@ def _once(fn):
     return wall, time.process_time() - cpu
 
 
-def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
+def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True, backend="auto"):
     """Rows (dicts: name, shape, fwd_ms, fwd_bwd_ms, peak_extra_mem_mb, runs, vs_yardstick,
     vs_yardstick_cpu).
 
@@ -243,17 +248,17 @@ def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
     g = torch.Generator().manual_seed(1)
     left, right = (torch.rand(batch, 3, height, width, generator=g).mul_(255).to(device) for _ in range(2))
 
-    scene_fwd = median_time(lambda: _graph_fwd(scene), repeats)
-    scene_fwd_bwd = median_time(lambda: _graph_fwd_bwd(scene), repeats)
-    noise_fwd = median_time(lambda: _graph_fwd(noise), heavy)
+    scene_fwd = median_time(lambda: _graph_fwd(scene, backend), repeats)
+    scene_fwd_bwd = median_time(lambda: _graph_fwd_bwd(scene, backend), repeats)
+    noise_fwd = median_time(lambda: _graph_fwd(noise, backend), heavy)
     yardstick_fwd = median_time(lambda: _yardstick_fwd(model, left, right), heavy)
     _yardstick_fwd_bwd(model, left, right)  # warm-up
-    _graph_fwd_bwd(noise)
+    _graph_fwd_bwd(noise, backend)
     rounds = []
     for _ in range(heavy):
         rounds.append((_once(lambda: _yardstick_fwd_bwd(model, left, right)),
-                       _once(lambda: _graph_fwd_bwd(scene)),
-                       _once(lambda: _graph_fwd_bwd(noise))))
+                       _once(lambda: _graph_fwd_bwd(scene, backend)),
+                       _once(lambda: _graph_fwd_bwd(noise, backend))))
     yardstick_fwd_bwd = statistics.median(r[0][0] for r in rounds)
 
     def versus(case):  # median over rounds of (case / yardstick), wall and CPU time
@@ -268,7 +273,7 @@ def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
     patches = (small[0].shape[2] // 20) * (small[0].shape[3] // 20)
 
     def peak(case, inputs):
-        return _peak_extra_mb(case, inputs, device) if memory else None
+        return _peak_extra_mb(case, inputs, device, backend) if memory else None
 
     return [
         dict(name="fast, synthetic scene", shape=_shape_text(scene[0]), runs=repeats,
@@ -287,6 +292,69 @@ def bench_graph_laplacian(repeats=5, quick=False, device="cpu", memory=True):
     ]
 
 
+def model_inputs(batch, height, width, seed=0, device="cpu"):
+    """(pred, left, curr, fine) as ZOLE training builds them for ``batch`` target crops:
+    the shipped model's prediction S as pred and curr, its zoomed prediction (r = 1.5) as fine."""
+    from zole.checkpoint import load_checkpoint
+    from zole.data import PhoneStereo
+    from zole.inference import predict_tensor
+
+    torch.manual_seed(seed)
+    model = load_checkpoint(None)
+    data = PhoneStereo("train", num_pairs=batch, height=height, width=width)
+    items = [data[i] for i in range(batch)]
+    left, right = (torch.stack([torch.as_tensor(item[side]).permute(2, 0, 1) for item in items]).float()
+                   for side in ("left", "right"))
+    with torch.no_grad():
+        fine = predict_tensor(model, left, right, zoom=1.5)
+        current = predict_tensor(model, left, right)
+    return tuple(t.to(device) for t in (current, left, current.clone(), fine))
+
+
+def compare_backends(backends, quick=False, model=False, repeats=5, device="cpu"):
+    """Rows (case, patches, {backend: (median CPU s, median wall s)}, windows / offsets CPU-time
+    ratio, the sweep backend "torch" takes) of forward + backward, rounds alternating backends."""
+    batch, height, width = _training_shape(quick)
+    crop = 256 // 4 if quick else 256
+    make = model_inputs if model else synthetic_scene
+    kind = "model" if model else "synthetic"
+    cases = [(f"{kind}, CPU training crops", make(2, crop, crop, device=device)),
+             (f"{kind}, training batch", make(batch, height, width, device=device))]
+    rows = []
+    for name, inputs in cases:
+        for backend in backends:  # warm-up (numba compiles on first use)
+            _graph_fwd_bwd(inputs, backend)
+        rounds = 3 if "batch" in name else repeats
+        times = {backend: [] for backend in backends}
+        for _ in range(rounds):
+            for backend in backends:
+                times[backend].append(_once(lambda: _graph_fwd_bwd(inputs, backend)))
+        medians = {b: (statistics.median(t[1] for t in v), statistics.median(t[0] for t in v)) for b, v in times.items()}
+        ratio = None
+        if "offsets" in times and "windows" in times:
+            ratio = statistics.median(w[1] / o[1] for w, o in zip(times["windows"], times["offsets"]))
+        rows.append(dict(name=name, shape=_shape_text(inputs[0]), runs=rounds, times=medians, ratio=ratio,
+                         torch_picks=_torch_pick(inputs)))
+    return rows
+
+
+def _torch_pick(inputs):
+    """The sweep that backend "torch" runs on these inputs (recorded, not timed)."""
+    from layers.graph_laplacian import offsets, windows
+
+    picked, saved = [], (offsets.sweep, windows.sweep)
+    for module in (offsets, windows):
+        def recording(*args, sweep=module.sweep, name=module.__name__.split(".")[-1], **kwargs):
+            picked.append(name)
+            return sweep(*args, **kwargs)
+        module.sweep = recording
+    try:
+        _graph_fwd(inputs, "torch")
+    finally:
+        offsets.sweep, windows.sweep = saved
+    return picked[0] if picked else "-"
+
+
 def _format(value, pattern):
     return "-" if value is None else pattern.format(value)
 
@@ -298,24 +366,33 @@ def main():
     parser.add_argument("--quick", action="store_true", help="quarter-size smoke run, not figures to report")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
-    parser.add_argument("--torch-sweeps", action="store_true",
-                        help="time the layer's torch sweeps instead of its compiled CPU loops (numba)")
-    parser.add_argument("--memory-child", nargs=4, metavar=("PATH", "CASE", "THREADS", "CPU_KERNELS"),
+    fast = [name for name in BACKENDS if name != "reference"]
+    parser.add_argument("--backend", default="auto", choices=fast, help="the layer's backend to time (default auto)")
+    parser.add_argument("--compare-backends", nargs="*", metavar="BACKEND", choices=fast,
+                        help="time these backends against each other instead (default: offsets windows torch "
+                             "and numba where it runs)")
+    parser.add_argument("--model", action="store_true",
+                        help="with --compare-backends: the shipped model's predictions as inputs (training's)")
+    parser.add_argument("--memory-child", nargs=4, metavar=("PATH", "CASE", "THREADS", "BACKEND"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_child:
-        path, case, threads, cpu_kernels = args.memory_child
-        _measure_memory_child(path, case, int(threads), bool(int(cpu_kernels)))
+        path, case, threads, backend = args.memory_child
+        _measure_memory_child(path, case, int(threads), backend)
         return
     if args.repeats < 1 or args.threads < 1:
         parser.error(f"--repeats and --threads must be >= 1, got {args.repeats} and {args.threads}")
     torch.set_num_threads(args.threads)
-    if args.torch_sweeps:
-        graph_laplacian_module._CPU_KERNELS = False
-    path = "CPU loops (numba)" if graph_laplacian_module._CPU_KERNELS and args.device == "cpu" else "torch sweeps"
-    print(f"device {args.device}, graph layer: {path}, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"load average {os.getloadavg()[0]:.1f}{' (quick sizes)' if args.quick else ''}\n")
-    rows = bench_graph_laplacian(args.repeats, args.quick, args.device, memory=not args.no_memory)
+    backend = resolve_backend(args.backend, args.device)
+    print(f"device {args.device}, graph layer: backend {backend!r}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, load average {os.getloadavg()[0]:.1f}"
+          f"{' (quick sizes)' if args.quick else ''}\n")
+    if args.compare_backends is not None:
+        backends = args.compare_backends or ["offsets", "windows", "torch"] + (
+            ["numba"] if resolve_backend("auto", args.device) == "numba" else [])
+        _print_comparison(compare_backends(backends, args.quick, args.model, args.repeats, args.device))
+        return
+    rows = bench_graph_laplacian(args.repeats, args.quick, args.device, memory=not args.no_memory, backend=backend)
     header = (f"{'case':<36} {'shape':<20} {'runs':>4} {'fwd ms':>10} {'fwd+bwd ms':>11} {'peak extra MB':>14} "
               f"{'vs yardstick':>13} {'(CPU time)':>11}")
     print(header)
@@ -327,6 +404,18 @@ def main():
     reference = next(r for r in rows if "full_batch_estimate_s" in r)
     print(f"\nreference extrapolated to the full batch: {reference['full_batch_estimate_s']:.0f} s "
           f"(target for the fast path: fwd+bwd <= 10 % of the yardstick, peak extra memory < 1024 MB)")
+
+
+def _print_comparison(rows):
+    backends = list(rows[0]["times"])
+    header = (f"{'case':<30} {'shape':<14} {'runs':>4} " + " ".join(f"{b + ' s':>14}" for b in backends)
+              + f" {'windows/offsets':>16} {'torch runs':>11}")
+    print("forward + backward, median CPU time (wall time) in seconds\n" + header)
+    print("-" * len(header))
+    for r in rows:
+        cells = " ".join(f"{f'{c:.3f} ({w:.3f})':>14}" for c, w in r["times"].values())
+        print(f"{r['name']:<30} {r['shape']:<14} {r['runs']:>4} {cells} {_format(r['ratio'], '{:.2f}'):>16} "
+              f"{r['torch_picks']:>11}")
 
 
 if __name__ == "__main__":

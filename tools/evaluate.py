@@ -35,11 +35,12 @@ from zole.cli import (UserError, add_dataclass_arguments, check_writable_output,
                       dataclass_from_arguments, run_cli, same_path, write_resolved_config)
 from zole.data import write_pfm
 from zole.data.factory import KINDS
+from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
+from zole.report import markdown_table, write_json
 from zole.scale_diversity import (evaluation_data, format_resolution, jsonable_metrics,
-                                  parse_resolution, rescaled_predictor)
-from zole.training.engine import resolve_device
-from zole.training.report import markdown_table, write_json
+                                  parse_resolution)
+from zole.zoom import rescaled
 
 METRIC_ORDER = ("psnr", "ssim", "epe", "3px", "d1")
 
@@ -83,11 +84,13 @@ def make_predictor(config: EvaluateConfig, resolution) -> Tuple[Callable, str]:
         from zole.onnx_runtime import StereoSession
 
         session = StereoSession(config.model, threads=config.threads or None)
-        predict = rescaled_predictor(pairwise_predictor(session.run), config.zoom, resolution)
+        # The runtime's own zoom (numpy resampling, as tools/infer_onnx.py runs it): the same
+        # disparity as infer_onnx.py gives, bit for bit.
+        predict = pairwise_predictor(session.predictor(config.zoom, resolution))
         return predict, Path(config.model).name
     if config.baseline is not None:
         predict = baseline_predictor(config.baseline, max_disparity=config.max_disparity)
-        return rescaled_predictor(predict, config.zoom, resolution), config.baseline
+        return rescaled(predict, config.zoom, resolution), config.baseline
     model = load_checkpoint(config.checkpoint, map_location=resolve_device(config.device))
     name = Path(config.checkpoint).name if config.checkpoint else "shipped model"
     return model_predictor(model, config.zoom, resolution), f"{model.arch} ({name})"

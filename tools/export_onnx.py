@@ -6,17 +6,18 @@
 Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W x 3 BGR, any
 size; output ``disparity``: float32 N x H x W, positive, at the input size; see
 ``zole.onnx_runtime``). ``--raw``: the bare network. ``--quantize int8``: static QDQ int8 for
-phones, calibrated on PhoneStereo("train") pairs. All logic is in ``zole.onnx.export``; the
-output is checked (writable, not the checkpoint) before the export starts, and its folder
-made. User errors end in one line on stderr and exit code 2.
+phones, calibrated on PhoneStereo("train") pairs. All logic is in
+``zole.checkpoint.export_checkpoint`` and ``zole.onnx.export``; the output is checked
+(writable, not the checkpoint) before the export starts, and its folder made. User errors end in
+one line on stderr and exit code 2.
 """
 import argparse
 import os
 
-from zole.checkpoint import DEFAULT_CHECKPOINT
+from zole.checkpoint import DEFAULT_CHECKPOINT, QUANTIZATIONS, export_checkpoint
 from zole.cli import UserError, check_writable_output, refuse_overwriting_inputs, run_cli
 from zole.io import MIN_INPUT_SIZE
-from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET, export_checkpoint
+from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET
 
 
 def main(argv) -> int:
@@ -34,7 +35,7 @@ def main(argv) -> int:
                              ">= 18 for Resize antialias)")
     parser.add_argument("--height", type=int, help="fix the input height (static shapes)")
     parser.add_argument("--width", type=int, help="fix the input width (static shapes)")
-    parser.add_argument("--quantize", choices=["int8"], default=None,
+    parser.add_argument("--quantize", choices=QUANTIZATIONS, default=None,
                         help="static int8 QDQ quantisation of the convolutions")
     parser.add_argument("--calibration-pairs", type=int, default=DEFAULT_CALIBRATION_PAIRS,
                         help="PhoneStereo('train') pairs to calibrate int8 ranges on "

@@ -7,7 +7,9 @@
 
 Outputs are POSITIVE left-view disparity in pixels: ``.pfm`` (float32), ``.npy`` (float32) or
 ``.png`` (16-bit KITTI style, value = disparity x 256). ``--zoom r`` runs the model on the pair
-resized by r (OpenCV INTER_LINEAR) and brings the disparity back (resized, divided by r).
+resized by r and brings the disparity back (resized, divided by r): the paper's eq. (1) with
+PyTorch's resampling (antialiased when shrinking, ``zole.zoom``), as ``tools/evaluate.py --model
+M.onnx --zoom r`` and the training's pseudo ground truth zoom.
 The latency of every pair (wall clock of resizing + onnxruntime) and their median are printed.
 Images must be at least 64 px per side (``zole.io.MIN_INPUT_SIZE``); in a folder, two images
 with one name (``a.png``, ``a.PNG``) are refused. Outputs are checked before the first pair

@@ -80,8 +80,13 @@ def _parser_type(kind) -> Tuple[Callable, int]:
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls, defaults=None,
-                            help_texts: Dict[str, str] = None) -> None:
-    """Add one ``--field-name`` flag per leaf field of dataclass ``cls``."""
+                            help_texts: Dict[str, str] = None, presets: Dict[str, Any] = None) -> None:
+    """Add one ``--field-name`` flag per leaf field of dataclass ``cls``.
+
+    ``defaults``: the instance whose values --help states as the defaults (e.g. the default
+    preset's); ``presets``: {name: instance} of the other presets, whose values --help adds
+    where they differ (``(default: 360; --preset paper: 10000)``). A help text that states its
+    own default (``(default: ...)``) gets none added."""
     defaults = defaults if defaults is not None else cls()
     help_texts = help_texts or {}
     seen = set()
@@ -92,7 +97,13 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls, defaults=None,
         seen.add(name)
         value = _default(defaults, path)
         flag = "--" + name.replace("_", "-")
-        text = help_texts.get(name, f.metadata.get("help", "")) + f" (default: {value})"
+        text = help_texts.get(name, f.metadata.get("help", ""))
+        if "(default:" not in text:
+            shown = [f"default: {value}"] + [
+                f"--preset {preset}: {_default(instance, path)}"
+                for preset, instance in (presets or {}).items()
+                if name != "preset" and _default(instance, path) != value]
+            text = f"{text} ({'; '.join(shown)})".lstrip()
         if kind is bool:
             parser.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=text)
             continue

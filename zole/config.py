@@ -78,11 +78,14 @@ class ZoleConfig:
     crop: Tuple[int, int] = (640, 640)
     val_every: int = 500
     graph_weight: float = 1.5
-    graph_normalization: str = field(default="patch", metadata={
+    # pixel is the default by measurement (README, "make demo and the graph normalisation"):
+    # on the phone domain patch degraded the model from the first validation on, pixel's
+    # best.pt beat the start and ZOLE-S
+    graph_normalization: str = field(default="pixel", metadata={
         "choices": GRAPH_NORMALIZATIONS,
-        "help": "patch: graph_weight x the mean of s^T L s over patches (the issue's reading); "
-                "pixel: divided by the patch's pixel count, the balance of eq. (4) with the "
-                "per-pixel L1"})
+        "help": "pixel: graph_weight x the mean of s^T L s over patches divided by the patch's "
+                "pixel count, the balance of eq. (4) with the per-pixel L1; patch: without the "
+                "division (the literal 1.5 x GraphLaplacianLayer, 400x stronger)"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

@@ -8,14 +8,16 @@ exists, EPE, 3-px error and KITTI D1 pooled over valid pixels.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Callable, Dict, Optional
 
 import numpy as np
 import torch
 
 from zole.data import collate_stereo
-from zole.inference import predict_tensor, resample
+from zole.inference import predict_tensor
 from zole.metrics import disparity_metrics, photometric_metrics
+from zole.zoom import rescaled
 
 try:
     from tqdm import tqdm
@@ -25,27 +27,18 @@ except ImportError:  # pragma: no cover
 
 def model_predictor(model, zoom: float = 1.0, resolution=None, device=None,
                     scale: float = 1.0) -> Callable:
-    """A batch predictor (B x 3 x H x W 0..255 -> B x 1 x H x W positive) for a torch model;
-    ``resolution`` (H, W) feeds the network at that size (the paper tests phones at 1024 x 1024),
-    ``scale`` at round(scale H) x round(scale W) of each batch's own size (1024 / 768 = 4/3 for
-    the paper's pairs), both then adapted to multiples of 64 by the deploy pipeline. The
-    disparity comes back at the pair's size, multiplied by W / W_fed."""
-    if resolution is not None and scale != 1.0:
-        raise ValueError(f"model_predictor: give resolution {resolution} or scale {scale}, not both")
-    if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
-        raise ValueError(f"model_predictor: scale must be a positive number, got {scale!r}")
+    """The predictor (``zole.zoom``: B x 3 x H x W 0..255 -> B x 1 x H x W positive, here on the
+    CPU) of a torch model on ``device`` (default: the model's), ``zole.zoom.rescaled``:
+    ``resolution`` (H, W) feeds the network at that size (the paper tests phones at
+    1024 x 1024), ``scale`` at round(scale H) x round(scale W) of each batch's own size
+    (1024 / 768 = 4/3 for the paper's pairs), both then adapted to multiples of 64 by the deploy
+    pipeline; ``zoom`` is eq. (1) at that size. The disparity comes back at the pair's size,
+    multiplied by W / W_fed. The arguments are checked here (``UserError``)."""
     device = device or next(model.parameters()).device
+    fed = rescaled(partial(predict_tensor, model), zoom=zoom, resolution=resolution, scale=scale)
 
     def predict(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        left, right = left.to(device), right.to(device)
-        height, width = left.shape[-2:]
-        fed = resolution
-        if fed is None and scale != 1.0:
-            fed = (max(1, round(scale * height)), max(1, round(scale * width)))
-        if fed is None:
-            return predict_tensor(model, left, right, zoom=zoom).cpu()
-        out = predict_tensor(model, resample(left, fed), resample(right, fed), zoom=zoom)
-        return (resample(out, (height, width)) * (width / fed[1])).cpu()
+        return fed(left.to(device), right.to(device)).cpu()
 
     return predict
 

@@ -11,35 +11,32 @@ Deploy net, for two BGR images of W x H (``_deploy``)::
 
 Zoom (paper eq. 1), ``r`` = ``zoom``: ``D' = (1 / r) down_r(S(up_r(P)))`` where ``up_r`` resizes
 both images to round(r H) x round(r W), ``S`` is the deploy net above at that size and
-``down_r`` resizes its disparity back to H x W. ``r = 1`` is the plain deploy net.
+``down_r`` resizes its disparity back to H x W: ``zole.zoom.rescaled`` of the deploy net, the
+operator every predictor (evaluation, scale diversity, the ONNX runtime) is zoomed with.
+``r = 1`` is the plain deploy net.
 
 ``predict`` (images) refuses pairs smaller than ``zole.io.MIN_INPUT_SIZE`` (64) pixels per side,
 before or after the zoom: the deploy resize would only enlarge and blur them (see the
 constant). ``predict_tensor`` is the pipeline itself and takes any size (training crops, tests
 of the ONNX graph against it).
 
-Resizing (``resample``) mirrors Caffe's Resample layer (type LINEAR, antialias: true, as in every
-Resample of the release). Caffe samples input x_in = (x_out + 0.5) f - 0.5 with f = in / out
-and normalised triangle weights, clipped at the border; that is PyTorch's bilinear
-``align_corners=False`` when enlarging (the only case of the deploy net), and its
-``antialias=True`` triangle of width f when shrinking (``down_r`` for r > 1). Two Caffe quirks
-are not copied: its y offset uses f_x and its x offset f_y (the same when the aspect ratio is
-kept, a shift below 0.01 px at 500 x 741 -> 512 x 768), and when one axis shrinks while the other
-grows Caffe also narrows the growing axis' triangle.
+Resizing (``resample``, defined in ``zole.zoom``) mirrors Caffe's Resample layer (type LINEAR,
+antialias: true, as in every Resample of the release): PyTorch's bilinear
+``align_corners=False`` when enlarging, its ``antialias=True`` triangle when shrinking.
 """
 from __future__ import annotations
 
-import math
+from functools import partial
 from typing import Tuple, Union
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from zole.cli import UserError
 from zole.io import check_input_size
 from zole.models.dispnet import INPUT_MULTIPLE
+from zole.zoom import check_zoom, resample, rescaled, seen_size
 
 __all__ = ["adapted_size", "resample", "predict_tensor", "predict"]
 
@@ -52,19 +49,6 @@ def adapted_size(height: int, width: int) -> Tuple[int, int]:
         raise ValueError(f"image size must be positive, got {height} x {width} (H x W)")
     return (-(-height // INPUT_MULTIPLE) * INPUT_MULTIPLE,
             -(-width // INPUT_MULTIPLE) * INPUT_MULTIPLE)
-
-
-def resample(x: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
-    """Caffe ``Resample`` (LINEAR, antialias) of a B x C x H x W float tensor to ``size`` (H, W)."""
-    size = (int(size[0]), int(size[1]))
-    if tuple(x.shape[-2:]) == size:
-        return x
-    shrinking = size[0] < x.shape[-2] or size[1] < x.shape[-1]
-    if not shrinking and x.device.type == "cpu" and x.shape[1] > 1:
-        # PyTorch's channels-last bilinear kernel gives the same values 1.6x faster for BGR
-        # images (measured: 2 x 3 x 256^2 -> 384^2), and DispNetC runs channels-last on CPU.
-        x = x.contiguous(memory_format=torch.channels_last)
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=shrinking)
 
 
 def _model_device_dtype(model: nn.Module) -> Tuple[torch.device, torch.dtype]:
@@ -90,23 +74,11 @@ def _deploy(model: nn.Module, left: torch.Tensor, right: torch.Tensor) -> torch.
     return resample(flow, (height, width)) * (-(width / adapted[1]))
 
 
-def _check_zoom(zoom) -> float:
-    if isinstance(zoom, bool) or not isinstance(zoom, (int, float)) or not (
-            math.isfinite(zoom) and zoom > 0):
-        raise UserError(f"zoom must be a positive finite number, got {zoom!r}")
-    return float(zoom)
-
-
-def _zoomed_size(height: int, width: int, zoom: float) -> Tuple[int, int]:
-    """round(r H) x round(r W): what ``up_r`` of eq. (1) makes of an H x W pair."""
-    return max(1, round(zoom * height)), max(1, round(zoom * width))
-
-
 def _check_seen_size(height: int, width: int, zoom: float) -> None:
     """The pair and, zoomed, what the network sees: at least MIN_INPUT_SIZE per side."""
     check_input_size(height, width)
     if zoom != 1.0:
-        check_input_size(*_zoomed_size(height, width, zoom), f"the images zoomed by {zoom:g}")
+        check_input_size(*seen_size(height, width, zoom), f"the images zoomed by {zoom:g}")
 
 
 def _check_pair(left: torch.Tensor, right: torch.Tensor, where: str) -> None:
@@ -136,20 +108,14 @@ def predict_tensor(model: nn.Module, left: torch.Tensor, right: torch.Tensor,
             raise ValueError(f"predict_tensor: {label} must be a floating point torch.Tensor "
                              f"(BGR 0..255), got {kind}")
     _check_pair(left, right, "predict_tensor")
-    zoom = _check_zoom(zoom)
+    deploy = rescaled(partial(_deploy, model), zoom=zoom)
     device, dtype = _model_device_dtype(model)
     out_device = left.device
     left, right = left.to(device, dtype), right.to(device, dtype)
     was_training = model.training
     model.eval()
     try:
-        if zoom == 1.0:
-            disparity = _deploy(model, left, right)
-        else:
-            height, width = left.shape[-2:]
-            zoomed = _zoomed_size(height, width, zoom)
-            fine = _deploy(model, resample(left, zoomed), resample(right, zoomed))
-            disparity = resample(fine, (height, width)) * (1.0 / zoom)
+        disparity = deploy(left, right)
     finally:
         model.train(was_training)
     return disparity.to(out_device, torch.float32)
@@ -181,7 +147,7 @@ def predict(model: nn.Module, left: ArrayOrTensor, right: ArrayOrTensor,
                              "same size")
         single = left.ndim == 3
         tensors = (_numpy_to_tensor(left, "left"), _numpy_to_tensor(right, "right"))
-        _check_seen_size(*tensors[0].shape[-2:], _check_zoom(zoom))
+        _check_seen_size(*tensors[0].shape[-2:], check_zoom(zoom))
         disparity = predict_tensor(model, *tensors, zoom=zoom)[:, 0].cpu().numpy()
         return disparity[0] if single else disparity
     if isinstance(left, torch.Tensor) and isinstance(right, torch.Tensor):
@@ -190,7 +156,7 @@ def predict(model: nn.Module, left: ArrayOrTensor, right: ArrayOrTensor,
                 raise ValueError(f"predict: {label} tensor must be uint8 or floating point "
                                  f"(BGR 0..255), got {image.dtype}")
         _check_pair(left, right, "predict")
-        _check_seen_size(*left.shape[-2:], _check_zoom(zoom))
+        _check_seen_size(*left.shape[-2:], check_zoom(zoom))
         return predict_tensor(model, left.float(), right.float(), zoom=zoom)[:, 0]
     raise TypeError(f"predict: left and right must both be numpy arrays or both torch tensors, "
                     f"got {type(left).__name__} and {type(right).__name__}")

@@ -14,10 +14,16 @@ Every error a user can cause (missing file, unreadable image, corrupt header, tr
 an unknown extension) raises FileNotFoundError or ``zole.cli.UserError`` (a ValueError) naming
 the file; arrays a format cannot hold raise ValueError.
 
+Every file zole writes (checkpoints, ONNX models) is written atomically (``atomic_write``): a
+failed write leaves no partial file and keeps whatever was at the path before.
+
 Only OpenCV and numpy: the torch-free deploy runtime (``zole.onnx_runtime``) imports it too,
 and takes from here the smallest image the deploy pipeline accepts (``MIN_INPUT_SIZE``).
 """
 import os
+import secrets
+from contextlib import contextmanager
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -299,3 +305,34 @@ def colorize_disparity(disp, max_disp=None) -> np.ndarray:
 def write_disparity_png(path, disp, max_disp=None) -> None:
     """Write :func:`colorize_disparity` of ``disp`` for people to look at (not for reading back)."""
     imwrite(os.fspath(path), colorize_disparity(disp, max_disp))
+
+
+# ----------------------------------------------------------------------------- atomic writes
+
+def check_parent_folder(path) -> None:
+    """FileNotFoundError unless the folder ``path`` goes into exists."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"{path}: directory {path.parent} does not exist")
+
+
+@contextmanager
+def atomic_write(path):
+    """Yield a temporary path beside ``path``; on success it is fsynced and ``os.replace``d onto
+    ``path``, on any failure it is removed and ``path`` is left as it was."""
+    path = Path(path)
+    check_parent_folder(path)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    with open(temporary, "xb"):
+        pass
+    try:
+        yield temporary
+        descriptor = os.open(temporary, os.O_RDONLY)
+        try:
+            os.fsync(descriptor)
+        finally:
+            os.close(descriptor)
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise

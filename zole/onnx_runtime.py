@@ -1,8 +1,8 @@
 """Torch-free deploy runtime of an exported zole model: onnxruntime, numpy and OpenCV only.
 
 This module must import without PyTorch (a phone or a server without it runs
-``tools/infer_onnx.py``), so of zole it imports only the torch-free ``zole.io``; it defines
-the graph contract that ``zole.onnx`` writes.
+``tools/infer_onnx.py``), so of zole it imports only the torch-free ``zole.io`` and
+``zole.zoom``; it defines the graph contract that ``zole.onnx`` writes.
 
 Graph contract of a deploy model (``tools/export_onnx.py``, default)::
 
@@ -22,7 +22,10 @@ per-channel mean (JSON, BGR, 0..1 units), the checkpoint provenance (JSON), the 
 and the quantisation.
 
 Images must be at least ``zole.io.MIN_INPUT_SIZE`` (64) pixels per side in ``predict`` (the
-size DispNetC can see; ``run`` is the bare graph and takes any size). In folders, pairs are
+size DispNetC can see; ``run`` is the bare graph and takes any size). ``predict``'s zoom and
+input resolution are ``zole.zoom.rescaled``, the operator of the PyTorch paths, resampling in
+numpy as PyTorch does (antialiased when shrinking), so that ``tools/infer_onnx.py --zoom r`` and
+``tools/evaluate.py --model M.onnx --zoom r`` give the same disparity. In folders, pairs are
 matched by file name without extension; two images of one folder with the same name (``a.png``
 and ``a.PNG``) are refused, not one of them silently dropped.
 
@@ -33,12 +36,10 @@ pixel reads back valid (0 is KITTI's "invalid"; negative predictions are stored 
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
-import cv2
 import numpy as np
 import onnxruntime as ort
 from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
@@ -46,6 +47,7 @@ from onnxruntime.capi import onnxruntime_pybind11_state as ort_state
 from zole.cli import UserError
 from zole.io import (KITTI_DISPARITY_SCALE, MIN_INPUT_SIZE, check_input_size, colorize_disparity,
                      imwrite, read_image, read_pair, write_pfm as _write_pfm)
+from zole.zoom import rescaled, seen_size
 
 __all__ = [
     "DEPLOY_INPUTS", "DEPLOY_OUTPUT", "RAW_INPUTS", "RAW_OUTPUT", "GRAPH_DEPLOY", "GRAPH_RAW",
@@ -115,6 +117,11 @@ def _first_line(error: BaseException) -> str:
     return lines[0][:300] if lines else type(error).__name__
 
 
+def _as_batch(image: np.ndarray) -> np.ndarray:
+    """uint8 H x W x 3 -> float32 1 x 3 x H x W, the layout of ``zole.zoom`` predictors."""
+    return image.transpose(2, 0, 1)[None].astype(np.float32)
+
+
 def _check_image(image: np.ndarray, label: str) -> None:
     if not isinstance(image, np.ndarray):
         raise ValueError(f"{label} must be a numpy array, got {type(image).__name__}")
@@ -173,37 +180,65 @@ class StereoSession:
                              f"only (static shape), got {height} x {width}; export it without "
                              "--height/--width for any size")
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """Disparity H x W (float32, positive) of one uint8 H x W x 3 BGR pair."""
+    def _check_pair(self, left: np.ndarray, right: np.ndarray) -> None:
         _check_image(left, "left")
         _check_image(right, "right")
         if left.shape != right.shape:
             raise UserError(f"left {left.shape[1]}x{left.shape[0]} and right "
                              f"{right.shape[1]}x{right.shape[0]} (W x H) must have the same size")
+
+    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Disparity H x W (float32, positive) of one uint8 H x W x 3 BGR pair."""
+        self._check_pair(left, right)
         self._check_size(left.shape[0], left.shape[1])
         feed = {DEPLOY_INPUTS[0]: np.ascontiguousarray(left)[None],
                 DEPLOY_INPUTS[1]: np.ascontiguousarray(right)[None]}
         return self.session.run([DEPLOY_OUTPUT], feed)[0][0]
 
-    def predict(self, left: np.ndarray, right: np.ndarray, zoom: float = 1.0) -> np.ndarray:
-        """Positive float32 disparity H x W of ``left``; ``zoom`` = r != 1 is test-time zoom:
-        both views resized by r (cv2 INTER_LINEAR), run, the disparity resized back and
-        divided by r (the paper's eq. 1 with OpenCV resizing). Both the pair and, zoomed, what
-        the network gets must have ``MIN_INPUT_SIZE`` pixels per side (``UserError``)."""
-        if isinstance(zoom, bool) or not isinstance(zoom, (int, float)) or not (
-                math.isfinite(zoom) and zoom > 0):
-            raise UserError(f"zoom must be a positive finite number, got {zoom!r}")
-        _check_image(left, "left")
-        height, width = left.shape[:2]
-        check_input_size(height, width)
-        if zoom == 1:
-            return self.run(left, right)
-        zoomed = (max(1, round(zoom * width)), max(1, round(zoom * height)))  # cv2: (W, H)
-        check_input_size(zoomed[1], zoomed[0], f"the images zoomed by {zoom:g}")
-        fine = self.run(cv2.resize(left, zoomed, interpolation=cv2.INTER_LINEAR),
-                        cv2.resize(right, zoomed, interpolation=cv2.INTER_LINEAR))
-        back = cv2.resize(fine, (width, height), interpolation=cv2.INTER_LINEAR)
-        return (back / np.float32(zoom)).astype(np.float32)
+    def _predict_batch(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """The graph as a ``zole.zoom`` predictor: float N x 3 x H x W BGR 0..255 ->
+        N x 1 x H x W, the images rounded to uint8 as the graph takes them (as
+        ``zole.baselines.to_bgr_uint8`` rounds them for the PyTorch paths)."""
+        def as_image(batch: np.ndarray) -> List[np.ndarray]:
+            pixels = np.clip(np.rint(batch), 0, 255).astype(np.uint8)
+            return list(pixels.transpose(0, 2, 3, 1))
+
+        maps = [self.run(l, r) for l, r in zip(as_image(left), as_image(right))]
+        return np.stack(maps)[:, None]
+
+    def predictor(self, zoom: float = 1.0, resolution: Optional[Tuple[int, int]] = None
+                  ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """``predict`` at ``zoom`` and ``resolution``, both checked here, once."""
+        graph = self._predict_batch
+        zoomed = rescaled(graph, zoom=zoom, resolution=resolution)
+        if resolution is None:
+            where = f"the images zoomed by {zoom:g}"
+        else:
+            where = f"the images at {resolution[1]}x{resolution[0]}" + (
+                f" zoomed by {zoom:g}" if zoom != 1 else "")
+
+        def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+            self._check_pair(left, right)
+            height, width = left.shape[:2]
+            check_input_size(height, width)
+            seen = seen_size(height, width, float(zoom), resolution)
+            if seen != (height, width):
+                check_input_size(*seen, where)
+            if zoomed is graph:  # nothing to resample: the graph on the pair as it is
+                return self.run(left, right)
+            return zoomed(_as_batch(left), _as_batch(right))[0, 0]
+
+        return predict
+
+    def predict(self, left: np.ndarray, right: np.ndarray, zoom: float = 1.0,
+                resolution: Optional[Tuple[int, int]] = None) -> np.ndarray:
+        """Positive float32 disparity H x W of ``left``. ``zoom`` = r != 1 is test-time zoom
+        (the paper's eq. 1: both views resized by r, run, the disparity resized back and
+        divided by r) and ``resolution`` (H', W') feeds the pair at that size: both
+        ``zole.zoom.rescaled``, antialiased bilinear resampling as in PyTorch. Both the pair
+        and what the network gets must have ``MIN_INPUT_SIZE`` pixels per side
+        (``UserError``)."""
+        return self.predictor(zoom, resolution)(left, right)
 
     def end_profiling(self) -> str:
         """Stop profiling; the path of onnxruntime's JSON profile."""

@@ -40,11 +40,12 @@ from zole.data import InMemoryCache, RandomCrop, collate_stereo
 from zole.data.factory import EMBEDDED, KINDS
 from zole.data.sample import DOMAIN_TARGET
 from zole.data.wrapper import DatasetWrapper
+from zole.devices import resolve_device
 from zole.evaluation import model_predictor
 from zole.metrics import THREE_PIXEL
+from zole.report import write_json
 from zole.scale_diversity import evaluation_data
-from zole.training.engine import Distributed, TrainingDiverged, build_optimizer, resolve_device
-from zole.training.report import write_json
+from zole.training.engine import Distributed, TrainingDiverged, build_optimizer
 from zole.training.stream import BatchStream
 from zole.training.zole_train import ZoleRun, frozen_biases, make_step
 

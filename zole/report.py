@@ -1,5 +1,7 @@
-"""Figures and tables of a ZOLE run: the validation curve (the paper's Fig. 5), a strip of
-left image / disparity before / after for a few validation pairs, and before/after tables."""
+"""Figures and tables of runs and evaluations: the validation curve (the paper's Fig. 5), a
+strip of left image / disparities for a few pairs (before / after, or per zoom as Fig. 3), the
+markdown tables of metrics and their JSON. Below both training and evaluation: neither imports
+the other for these."""
 from __future__ import annotations
 
 import json

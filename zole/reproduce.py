@@ -40,12 +40,11 @@ from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint, read_checkpoint
 from zole.cli import UserError, to_jsonable, write_resolved_config
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import make_dataset
+from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
+from zole.report import markdown_table, plot_validation_curves, save_comparison_strip, write_json
 from zole.scale_diversity import (evaluation_data, format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
-from zole.training.engine import resolve_device
-from zole.training.report import (markdown_table, plot_validation_curves, save_comparison_strip,
-                                  write_json)
 from zole.training.zole_train import ZoleRun, cpu_preset, train_zole
 
 # Table 1's adapted models, in the paper's order, and their display names.
@@ -132,7 +131,7 @@ def _comparable(recipe: dict) -> dict:
     """The settings that change a run's result (JSON-normalised)."""
     recipe = json.loads(json.dumps(recipe))
     return {key: value for key, value in recipe.items()
-            if key not in ("resume", "out", "threads", "device")}
+            if key not in ("resume", "overwrite", "out", "threads", "device")}
 
 
 def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
@@ -149,6 +148,9 @@ def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
         if int(state["iteration"]) >= run.zole.iterations:
             return list(state["history"])
         run = dataclasses.replace(run, resume=True)
+    else:
+        # no last.pt: nothing to resume, so a folder a killed run left (logs only) starts afresh
+        run = dataclasses.replace(run, overwrite=True)
     _, result = train_zole(run, argv=["zole.reproduce", run.zole.mode], progress=progress)
     if result.stopped_early:
         raise Interrupted(f"{run.zole.mode} stopped at iteration {result.iteration}; "

@@ -5,10 +5,12 @@ Feeding the same pair at a finer scale gives another disparity map (eq. 1 with r
     D' = (1 / r) down_r( S( up_r(P) ) )
 
 and a pair resized to an input resolution W' x H' (Table 3: "a resolution of N means the
-stereo pairs are resized to N x N") gives (W / W') resize_back(S(resize(P))). The 3-px error
-first falls then rises with the scale (DispNetC on KITTI 2015: 14.26% at 896, 8.81% at 1664,
-10.53% at 2432). ``scale_diversity`` measures that curve for a model on any dataset with
-ground truth; ``save_zoom_strip`` draws the disparity of one pair at r = 1, 1.5, 2 (Fig. 3).
+stereo pairs are resized to N x N") gives (W / W') resize_back(S(resize(P))): both
+``zole.zoom.rescaled`` of any predictor (a network, an ONNX model, a classical matcher). The
+3-px error first falls then rises with the scale (DispNetC on KITTI 2015: 14.26% at 896,
+8.81% at 1664, 10.53% at 2432). ``scale_diversity`` measures that curve for a model on any
+dataset with ground truth; ``save_zoom_strip`` draws the disparity of one pair at r = 1, 1.5, 2
+(Fig. 3).
 
 Scales are written ``WxH`` (``1280x384``) or ``N`` (N x N) for input resolutions, and as
 numbers for zoom ratios. Internally a resolution is (H, W), as everywhere in zole.
@@ -28,14 +30,14 @@ from zole.checkpoint import load_checkpoint
 from zole.cli import write_resolved_config
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import KINDS, make_dataset, make_ground_truth
+from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
-from zole.inference import resample
-from zole.training.engine import resolve_device
-from zole.training.report import markdown_table, save_comparison_strip, write_json
+from zole.report import markdown_table, save_comparison_strip, write_json
+from zole.zoom import check_zoom
 
 __all__ = ["DEFAULT_ZOOMS", "STRIP_ZOOMS", "Scale", "ScaleDiversityConfig", "parse_resolution",
-           "format_resolution", "scales_of", "rescaled_predictor", "scale_diversity",
-           "save_zoom_strip", "evaluation_data", "jsonable_metrics", "run_scale_diversity"]
+           "format_resolution", "scales_of", "scale_diversity", "save_zoom_strip",
+           "evaluation_data", "jsonable_metrics", "run_scale_diversity"]
 
 # Zoom ratios swept when neither --zooms nor --resolutions is given: the paper's r = 1, 1.5, 2
 # of Fig. 3 and the 1.2 .. 2 range it found to work for ZOLE.
@@ -64,13 +66,6 @@ def format_resolution(resolution: Tuple[int, int]) -> str:
     return f"{resolution[1]}x{resolution[0]}"
 
 
-def _check_zoom(zoom) -> float:
-    if isinstance(zoom, bool) or not isinstance(zoom, (int, float)) or not (
-            math.isfinite(zoom) and zoom > 0):
-        raise ValueError(f"zoom must be a positive finite number, got {zoom!r}")
-    return float(zoom)
-
-
 @dataclass(frozen=True)
 class Scale:
     """One input scale: a zoom ratio r and/or an input resolution (H, W)."""
@@ -92,40 +87,8 @@ def scales_of(resolutions: Sequence[str] = (), zooms: Sequence[float] = ()) -> L
     if not resolutions and not zooms:
         zooms = DEFAULT_ZOOMS
     scales = [Scale(resolution=parse_resolution(text)) for text in resolutions]
-    scales += [Scale(zoom=_check_zoom(zoom)) for zoom in zooms]
+    scales += [Scale(zoom=check_zoom(zoom)) for zoom in zooms]
     return scales
-
-
-def rescaled_predictor(predict: Callable, zoom: float = 1.0,
-                       resolution: Optional[Tuple[int, int]] = None) -> Callable:
-    """Any batch predictor (B x 3 x H x W 0..255 -> B x 1 x H x W positive disparity) fed at
-    another scale, as ``zole.evaluation.model_predictor`` feeds a network:
-
-        resolution (H', W'):  (W / W') resample_back(predict(resample(P, H' x W')))
-        zoom r:               (1 / r) down_r(predict(up_r(P)))        (eq. 1)
-
-    both with Caffe's Resample (``zole.inference.resample``); the zoom applies to the pair at
-    the resolution. Predictors that take uint8 images (ONNX, classical matchers) see the
-    resampled pair rounded to 0..255.
-    """
-    zoom = _check_zoom(zoom)
-
-    def at_zoom(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        if zoom == 1.0:
-            return predict(left, right)
-        height, width = left.shape[-2:]
-        zoomed = (max(1, round(zoom * height)), max(1, round(zoom * width)))
-        fine = predict(resample(left, zoomed), resample(right, zoomed))
-        return resample(fine, (height, width)) * (1.0 / zoom)
-
-    def rescaled(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        if resolution is None:
-            return at_zoom(left, right)
-        height, width = left.shape[-2:]
-        fed = at_zoom(resample(left, resolution), resample(right, resolution))
-        return resample(fed, (height, width)) * (width / resolution[1])
-
-    return rescaled
 
 
 class _Cached:
@@ -189,7 +152,7 @@ def save_zoom_strip(predict_at_zoom: Callable[[float], Callable], sample: dict, 
     batch = collate_stereo([sample])
     columns = {}
     for zoom in zooms:
-        disparity = predict_at_zoom(_check_zoom(zoom))(batch["left"], batch["right"])
+        disparity = predict_at_zoom(check_zoom(zoom))(batch["left"], batch["right"])
         columns[f"r = {zoom:g}"] = disparity[0, 0].cpu().numpy()
     if ground_truth is not None:
         columns["ground truth"] = np.asarray(ground_truth, dtype=np.float32)

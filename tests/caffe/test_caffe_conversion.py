@@ -314,7 +314,7 @@ def test_non_finite_weights_are_refused_at_load_and_convert(tmp_path, suffix):
 def _write_unchecked(net: CaffeNet, model, path):
     """``net``'s weights in ``path``'s format, without the writers' finiteness check."""
     from zole.caffe.hdf5 import write_caffe_hdf5
-    from zole.checkpoint import _checkpoint_dict
+    from zole.pt_format import _checkpoint_dict
     if path.name.endswith(".h5"):
         write_caffe_hdf5(path, net)
         return path

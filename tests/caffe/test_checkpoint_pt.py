@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import zole.checkpoint as checkpoint
+import zole.pt_format as pt_format
 from zole.checkpoint import (CHECKPOINT_FORMAT, CheckpointError, NonFiniteWeightsError, load_any,
                              load_checkpoint, read_checkpoint, save_any, save_checkpoint)
 from zole.models import build_model
@@ -129,8 +130,8 @@ def _saved(tmp_path, obj):
 
 
 def _valid_contents(model):
-    return checkpoint._checkpoint_dict(model.state_dict(), {"arch": "DispNetC", "width": WIDTH},
-                                       {})
+    return pt_format._checkpoint_dict(model.state_dict(), {"arch": "DispNetC", "width": WIDTH},
+                                      {})
 
 
 @pytest.mark.parametrize("edit, message", [

@@ -104,4 +104,4 @@ def test_presets_have_the_papers_sizes_and_flags_override_them():
     assert (paper.run.zole.iterations, paper.run.zole.batch_size, paper.run.zole.crop) == (10_000, 6, (640, 640))
     cpu = rep.preset(rep.ReproduceConfig(iterations=30, num_test=5, resolutions=("64",)))
     assert (cpu.run.zole.iterations, cpu.run.zole.val_every, cpu.num_test, cpu.resolutions) == (30, 30, 5, ("64",))
-    assert cpu.run.image_size == (320, 320) and cpu.test_resolution is None
+    assert cpu.run.image_size == (320, 320) and cpu.test_resolution == (427, 427)

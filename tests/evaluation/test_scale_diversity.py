@@ -1,5 +1,6 @@
-"""zole.scale_diversity and tools/scale_diversity.py: scales, the rescaled predictor against
-the network's own zoom/resolution path, and the sweep with its table and strip."""
+"""zole.scale_diversity and tools/scale_diversity.py: scales, ``zole.zoom.rescaled`` around a
+predictor against the network's own zoom/resolution path, and the sweep with its table and
+strip."""
 import json
 import runpy
 from pathlib import Path
@@ -12,8 +13,8 @@ from zole.cli import run_cli
 from zole.evaluation import model_predictor
 from zole.inference import predict_tensor
 from zole.models import build_model
-from zole.scale_diversity import (DEFAULT_ZOOMS, Scale, parse_resolution, rescaled_predictor,
-                                  scales_of)
+from zole.scale_diversity import DEFAULT_ZOOMS, Scale, parse_resolution, scales_of
+from zole.zoom import rescaled
 
 SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "scale_diversity.py"
 
@@ -46,11 +47,11 @@ def _constant(value):
     return predict
 
 
-def test_rescaled_predictor_scales_the_disparity_back():
+def test_rescaled_scales_the_disparity_back():
     left = right = torch.rand(2, 3, 20, 30) * 255
-    assert torch.allclose(rescaled_predictor(_constant(6.0), zoom=2.0)(left, right),
+    assert torch.allclose(rescaled(_constant(6.0), zoom=2.0)(left, right),
                           torch.full((2, 1, 20, 30), 3.0))
-    at_resolution = rescaled_predictor(_constant(6.0), resolution=(40, 90))(left, right)
+    at_resolution = rescaled(_constant(6.0), resolution=(40, 90))(left, right)
     assert at_resolution.shape == (2, 1, 20, 30)
     assert torch.allclose(at_resolution, torch.full_like(at_resolution, 6.0 * 30 / 90))
 
@@ -64,17 +65,17 @@ def tiny(tmp_path_factory):
     return model, str(path)
 
 
-def test_rescaled_predictor_matches_the_network_path(tiny):
+def test_rescaled_matches_the_network_path(tiny):
     """Wrapping the plain network gives model_predictor's zoom and resolution exactly."""
     model, _ = tiny
     generator = torch.Generator().manual_seed(0)
     left, right = (torch.rand(1, 3, 64, 96, generator=generator) * 255 for _ in range(2))
     plain = lambda l, r: predict_tensor(model, l, r)  # noqa: E731
     for zoom, resolution in ((1.5, None), (1.0, (64, 128)), (1.25, (96, 128))):
-        wrapped = rescaled_predictor(plain, zoom, resolution)(left, right)
+        wrapped = rescaled(plain, zoom, resolution)(left, right)
         direct = model_predictor(model, zoom, resolution)(left, right)
-        assert torch.allclose(wrapped, direct, atol=1e-5), (zoom, resolution)
-    assert not torch.allclose(rescaled_predictor(plain, 2.0)(left, right), plain(left, right))
+        assert torch.equal(wrapped, direct), (zoom, resolution)  # one operator, one result
+    assert not torch.allclose(rescaled(plain, 2.0)(left, right), plain(left, right))
 
 
 def test_tool_sweeps_resolutions_and_zooms_and_draws_the_strip(tiny, tmp_path, capsys):

@@ -1,20 +1,27 @@
 """Tests of GraphLaplacianLayer in the manner of Caffe's layer tests (test_<x>_layer.cpp).
 
-The fast path is compared with graph_laplacian_reference (dense L = D - A per patch), which is
-itself checked against a 2 x 2 patch worked out by hand below.
+Every fast backend is compared with graph_laplacian_reference (dense L = D - A per patch), which
+is itself checked against a 2 x 2 patch worked out by hand below.
 """
 import math
 
 import pytest
 import torch
 
-import layers._graph_laplacian_cpu as graph_laplacian_cpu
-import layers.graph_laplacian as graph_laplacian_module
+import layers
 from layers.graph_laplacian import (
+    BACKENDS,
     GraphLaplacianLayer,
+    _common,
+    _torch_common,
     exemplars,
     graph_laplacian_loss,
     graph_laplacian_reference,
+    numba_cpu,
+    offsets,
+    resolve_backend,
+    torch_sweeps,
+    windows,
 )
 
 RTOL = {torch.float32: 1e-5, torch.float64: 1e-10}
@@ -69,28 +76,24 @@ CONFIGS = [
 ]
 
 
-@pytest.fixture(params=["offsets", "windows", "cpu kernels"])
-def sweep(request, monkeypatch):
-    """Each test below runs with each implementation of the fast path: either torch sweep (the
-    cost model picks otherwise) and the compiled CPU loops (numba; the default on CPU)."""
-    if request.param == "cpu kernels":
-        if not graph_laplacian_cpu.available():
-            pytest.skip("numba is not installed")
-        monkeypatch.setattr(graph_laplacian_module, "_CPU_KERNELS", True)
-    else:
-        monkeypatch.setattr(graph_laplacian_module, "_CPU_KERNELS", False)
-        cost = 0.0 if request.param == "offsets" else math.inf
-        monkeypatch.setattr(graph_laplacian_module, "_offset_cost", lambda *args: cost)
+needs_numba = pytest.mark.skipif(not numba_cpu.available(), reason="numba is not installed")
+
+
+@pytest.fixture(params=["offsets", "windows", pytest.param("numba", marks=needs_numba)])
+def backend(request):
+    """Each test below runs with each fast backend: both torch sweeps (backend "torch" picks one
+    of them per call, see test_torch_backend_is_the_sweep_the_cost_model_picks) and the
+    compiled CPU loops (numba; the default on CPU)."""
     return request.param
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("batch, height, width, patch_size, min_degree, gray, extra", CONFIGS)
 def test_forward_and_backward_match_reference(batch, height, width, patch_size, min_degree, gray, extra, dtype,
-                                              sweep):
+                                              backend):
     pred, left, curr, fine = _scene(batch, height, width, dtype, gray=gray, seed=batch + height)
     params = dict(patch_size=patch_size, min_degree=min_degree, **extra)
-    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
+    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, backend=backend, **params)
     ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, **params)
     assert loss.dtype == dtype and grad.dtype == dtype
     assert ref_loss > 1.0  # non-trivial: the patches have edges with differing disparities
@@ -100,14 +103,14 @@ def test_forward_and_backward_match_reference(batch, height, width, patch_size, 
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_saturated_patches_match_reference(dtype, sweep):
+def test_saturated_patches_match_reference(dtype, backend):
     # Uniform noise: every eps^2 exceeds the denormal limit, so the fast path needs no exact eps^2
     # and gives the pairs beyond d2_max weight 0, while the reference keeps their denormals.
     g = torch.Generator().manual_seed(3)
     pred, curr, fine = (torch.rand(2, 1, 20, 25, generator=g, dtype=dtype) * 80 for _ in range(3))
     left = torch.rand(2, 3, 20, 25, generator=g, dtype=dtype) * 255
     params = dict(patch_size=10)
-    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
+    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, backend=backend, **params)
     ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, **params)
     assert ref_loss > 0
     torch.testing.assert_close(loss, ref_loss, rtol=RTOL[dtype], atol=0)
@@ -119,24 +122,25 @@ def test_saturated_patches_match_reference(dtype, sweep):
     (1, 1, 1 << 18, 0),  # a group per reach: the most groups
     (3, 4, 1 << 18, 10 ** 12),  # one group: every patch swept with the widest window
 ])
+@pytest.mark.parametrize("backend", ["offsets", "windows"])  # numba's: test_cpu_kernel_chunks_and_threads_...
 def test_chunking_and_dense_fallback_match_reference(monkeypatch, near_radius, seeds, window_slots, step_cost,
-                                                     sweep):
+                                                     backend):
     # Tiny chunks exercise the chunk boundaries; min_degree above the certified neighbours of
     # the near neighbourhood forces every vertex through the dense-row fallback. The speed knobs
     # (near radius, seed vertices, window size, grouping cost) must not change the result.
-    monkeypatch.setattr(graph_laplacian_module, "_CHUNK_PATCHES", 3)
-    monkeypatch.setattr(graph_laplacian_module, "_CHUNK_ROWS", 7)
-    monkeypatch.setattr(graph_laplacian_module, "_NEAR_RADIUS", near_radius)
-    monkeypatch.setattr(graph_laplacian_module, "_SEED_VERTICES", seeds)
-    monkeypatch.setattr(graph_laplacian_module, "_WINDOW_SLOTS", window_slots)
-    monkeypatch.setattr(graph_laplacian_module, "_WINDOW_STEP_COST", step_cost)
+    monkeypatch.setattr(_torch_common, "CHUNK_PATCHES", 3)
+    monkeypatch.setattr(_torch_common, "CHUNK_ROWS", 7)
+    monkeypatch.setattr(_torch_common, "NEAR_RADIUS", near_radius)
+    monkeypatch.setattr(_torch_common, "SEED_VERTICES", seeds)
+    monkeypatch.setattr(windows, "WINDOW_SLOTS", window_slots)
+    monkeypatch.setattr(windows, "WINDOW_STEP_COST", step_cost)
     pred, left, curr, fine = _scene(2, 26, 31, torch.float64, seed=11)
     for params in (
         dict(patch_size=6, min_degree=4),
         dict(patch_size=6, min_degree=30),
         dict(patch_size=4, min_degree=15),  # complete graph: eps is every vertex's farthest distance
     ):
-        loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
+        loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, backend=backend, **params)
         ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, **params)
         torch.testing.assert_close(loss, ref_loss, rtol=1e-10, atol=0)
         torch.testing.assert_close(grad, ref_grad, rtol=1e-10, atol=1e-10 * ref_grad.abs().max().item())
@@ -190,11 +194,11 @@ def test_exemplars_use_bgr_luma_and_weights():
     assert gray.item() == pytest.approx(30.0)
 
 
-def test_gradcheck_float64(sweep):
+def test_gradcheck_float64(backend):
     pred, left, curr, fine = _scene(1, 9, 8, torch.float64, seed=5)
     pred = pred.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(
-        lambda s: graph_laplacian_loss(s, left, curr, fine, patch_size=4, min_degree=3),
+        lambda s: graph_laplacian_loss(s, left, curr, fine, patch_size=4, min_degree=3, backend=backend),
         (pred,),
         eps=1e-6,
         atol=1e-7,
@@ -284,29 +288,30 @@ def test_map_smaller_than_a_patch_gives_zero_loss_and_gradient(height, width):
     assert graph_laplacian_reference(pred, left, curr, fine).item() == 0.0
 
 
-def test_pixels_outside_the_tiling_get_no_loss_and_no_gradient(sweep):
+def test_pixels_outside_the_tiling_get_no_loss_and_no_gradient(backend):
     pred, left, curr, fine = _scene(1, 13, 17, torch.float64, seed=4)  # 5 x 5 tiles: 2 x 3 of them
-    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=5)
+    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=5, backend=backend)
     assert not grad[..., 10:, :].any() and not grad[..., :, 15:].any()
     moved = pred.clone()
     moved[..., 10:, :] += 50
     moved[..., :, 15:] -= 50
-    assert graph_laplacian_loss(moved, left, curr, fine, patch_size=5).item() == loss.item()
+    assert graph_laplacian_loss(moved, left, curr, fine, patch_size=5, backend=backend).item() == loss.item()
 
 
 @pytest.mark.parametrize("alpha", [0.2, 0.0])
-def test_constant_patches_are_finite_and_match_reference(alpha, sweep):
+def test_constant_patches_are_finite_and_match_reference(alpha, backend):
     # All exemplars constant: d^2 = alpha * l^2, many ties at eps (alpha = 0: every d is 0, so
     # eps = 0 and the graph is complete with unit weights).
     g = torch.Generator().manual_seed(9)
     pred = torch.rand(1, 1, 10, 15, generator=g, dtype=torch.float64) * 10
     left = torch.full((1, 3, 10, 15), 90.0, dtype=torch.float64)
     curr = torch.full((1, 1, 10, 15), 12.0, dtype=torch.float64)
-    loss = graph_laplacian_loss(pred, left, curr, curr, patch_size=5, alpha=alpha)
+    loss = graph_laplacian_loss(pred, left, curr, curr, patch_size=5, alpha=alpha, backend=backend)
     assert math.isfinite(loss.item()) and loss.item() > 0
     reference = graph_laplacian_reference(pred, left, curr, curr, patch_size=5, alpha=alpha)
     torch.testing.assert_close(loss, reference, rtol=1e-10, atol=0)
-    flat = graph_laplacian_loss(torch.full_like(pred, 3.0), left, curr, curr, patch_size=5, alpha=alpha)
+    flat = graph_laplacian_loss(torch.full_like(pred, 3.0), left, curr, curr, patch_size=5, alpha=alpha,
+                                backend=backend)
     assert flat.item() == 0.0
 
 
@@ -355,15 +360,15 @@ def test_bad_parameters_raise(params, match):
 def test_window_groups_cover_every_patch_with_edges_once(monkeypatch):
     # Limits sorted descending; the last patches' limits are below alpha (no pair can be an edge).
     p, alpha = 6, 0.5
-    offsets = graph_laplacian_module._alpha_l2_offsets(p, alpha, torch.float64, "cpu")
+    table = _common.alpha_l2_offsets(p, alpha, torch.float64, "cpu")
     limits = torch.tensor([30.0, 30.0, 9.0, 4.0, 4.0, 1.0, 0.6, 0.4, 0.1], dtype=torch.float64)
-    extents = graph_laplacian_module._window_extents(limits, offsets, p)
+    extents = windows.window_extents(limits, table, p)
     # extent at dy = 0: the largest dx with alpha dx^2 <= limit (capped at P - 1).
     assert extents[:, 0].tolist() == [5, 5, 4, 2, 2, 1, 1, 0, 0]
     assert extents[2].tolist() == [4, 4, 3, 3, 1, -1]  # dy^2 + dx^2 <= 18
     for step_cost, expected_groups in ((0, 4), (10 ** 12, 1)):
-        monkeypatch.setattr(graph_laplacian_module, "_WINDOW_STEP_COST", step_cost)
-        groups, _ = graph_laplacian_module._window_groups(extents, p)
+        monkeypatch.setattr(windows, "WINDOW_STEP_COST", step_cost)
+        groups, _ = windows.window_groups(extents, p)
         assert groups[0][0] == 0
         assert groups[-1][1] == 7  # the two patches without any possible edge are skipped
         assert all(a[1] == b[0] for a, b in zip(groups, groups[1:]))  # contiguous, no overlap
@@ -378,17 +383,13 @@ def test_window_groups_cover_every_patch_with_edges_once(monkeypatch):
 ])
 def test_cost_model_picks_the_sweep_for_the_workload(monkeypatch, patches, limit, expected):
     picked = []
-    for name in ("offsets", "windows"):
-        monkeypatch.setattr(graph_laplacian_module, f"_{name[:-1]}_sweep",
-                            lambda *args, name=name: picked.append(name))
+    for module in (offsets, windows):
+        monkeypatch.setattr(module, "sweep", lambda *args, name=module.__name__: picked.append(name.split(".")[-1]))
     p = 20
-    offsets = graph_laplacian_module._alpha_l2_offsets(p, 0.2, torch.float32, "cpu")
+    table = _common.alpha_l2_offsets(p, 0.2, torch.float32, "cpu")
     planes = torch.zeros(4, p, p, patches)
-    graph_laplacian_module._laplacian_sweep(planes, p, offsets, torch.full((patches,), limit), True)
+    torch_sweeps.cost_model_sweep(planes, p, table, torch.full((patches,), limit), True)
     assert picked == [expected]
-
-
-needs_numba = pytest.mark.skipif(not graph_laplacian_cpu.available(), reason="numba is not installed")
 
 
 @needs_numba
@@ -398,12 +399,11 @@ needs_numba = pytest.mark.skipif(not graph_laplacian_cpu.available(), reason="nu
     (1 << 18, 5),  # more threads than the patches of a small batch allow
 ])
 def test_cpu_kernel_chunks_and_threads_match_reference(monkeypatch, chunk_slots, threads):
-    monkeypatch.setattr(graph_laplacian_module, "_CPU_KERNELS", True)
-    monkeypatch.setattr(graph_laplacian_cpu, "_CHUNK_SLOTS", chunk_slots)
+    monkeypatch.setattr(numba_cpu, "_CHUNK_SLOTS", chunk_slots)
     monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
     pred, left, curr, fine = _scene(2, 26, 31, torch.float64, seed=5)
     for params in (dict(patch_size=6), dict(patch_size=4, min_degree=15)):  # the latter: complete graphs
-        loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, **params)
+        loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, backend="numba", **params)
         ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, **params)
         assert ref_loss > 1.0
         torch.testing.assert_close(loss, ref_loss, rtol=1e-10, atol=0)
@@ -418,24 +418,88 @@ def test_cpu_kernel_limits_equal_the_exact_eps2_bit_for_bit(dtype, levels):
     g = torch.Generator().manual_seed(7)
     p, alpha, min_degree = 8, 0.2, 4
     tiles = (torch.randint(0, levels, (3, 40, p * p), generator=g).to(dtype) * (9.0 / levels))
-    offsets = graph_laplacian_module._alpha_l2_offsets(p, alpha, dtype, "cpu")
-    dense = graph_laplacian_module._alpha_l2_dense(offsets, p)
-    d2_max = graph_laplacian_module._denormal_free_d2(dtype)
-    exact = graph_laplacian_module._epsilon2(graph_laplacian_module._patch_last(tiles, p), tiles, p, offsets,
-                                             dense, min_degree).clamp(max=d2_max)
-    tables = graph_laplacian_cpu.typed_tables(p, graph_laplacian_module._half_offsets(p), offsets, min_degree,
-                                              tiles.numpy().dtype)
-    limits = graph_laplacian_cpu.limits(tiles.numpy(), p, tables, min_degree, d2_max)
+    table = _common.alpha_l2_offsets(p, alpha, dtype, "cpu")
+    d2_max = _common.denormal_free_d2(dtype)
+    exact = _torch_common.epsilon2(_torch_common.patch_last(tiles, p), tiles, p, table, min_degree).clamp(max=d2_max)
+    tables = numba_cpu.typed_tables(p, _common.half_offsets(p), table, min_degree, tiles.numpy().dtype)
+    limits = numba_cpu.limits(tiles.numpy(), p, tables, min_degree, d2_max)
     assert torch.equal(torch.from_numpy(limits), exact)
     assert exact.min() > 0 and exact.unique().numel() > 1  # non-trivial limits
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_loss_without_gradient_equals_the_loss_with_it(dtype, sweep):
+def test_loss_without_gradient_equals_the_loss_with_it(dtype, backend):
     # Under torch.no_grad() the fast path skips accumulating L s; the loss must not change.
     pred, left, curr, fine = _scene(2, 26, 31, dtype, seed=2)
-    loss, _ = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=6)
+    loss, _ = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=6, backend=backend)
     with torch.no_grad():
-        plain = graph_laplacian_loss(pred, left, curr, fine, patch_size=6)
+        plain = graph_laplacian_loss(pred, left, curr, fine, patch_size=6, backend=backend)
     assert loss > 1.0
     torch.testing.assert_close(plain, loss, rtol=RTOL[dtype], atol=0)
+
+
+def test_backend_reference_is_graph_laplacian_reference():
+    pred, left, curr, fine = _scene(1, 20, 30, torch.float64, seed=8)
+    loss, grad = _loss_and_grad(graph_laplacian_loss, pred, left, curr, fine, patch_size=10, backend="reference")
+    ref_loss, ref_grad = _loss_and_grad(graph_laplacian_reference, pred, left, curr, fine, patch_size=10)
+    assert ref_loss > 1.0
+    assert torch.equal(loss, ref_loss) and torch.equal(grad, ref_grad)
+
+
+def test_torch_backend_is_the_sweep_the_cost_model_picks(monkeypatch):
+    # Few patches with small eps: the windowed sweep; 100 saturated patches: the offset sweep.
+    picked = []
+    for module in (offsets, windows):
+        def recording(*args, sweep=module.sweep, name=module.__name__.split(".")[-1], **kwargs):
+            picked.append(name)
+            return sweep(*args, **kwargs)
+        monkeypatch.setattr(module, "sweep", recording)
+    g = torch.Generator().manual_seed(4)
+    noise = [torch.rand(1, c, 200, 200, generator=g, dtype=torch.float64) * 80 for c in (1, 3, 1, 1)]
+    for inputs, expected in ((_scene(1, 40, 60, torch.float64, seed=1), "windows"), (noise, "offsets")):
+        picked.clear()
+        loss, grad = _loss_and_grad(graph_laplacian_loss, *inputs, backend="torch")
+        assert picked == [expected]
+        picked.clear()
+        same_loss, same_grad = _loss_and_grad(graph_laplacian_loss, *inputs, backend=expected)
+        assert torch.equal(loss, same_loss) and torch.equal(grad, same_grad) and loss > 0
+
+
+def test_auto_is_numba_on_the_cpu_when_importable_else_torch(monkeypatch):
+    assert resolve_backend("auto", "cpu") == ("numba" if numba_cpu.available() else "torch")
+    assert resolve_backend("auto", "cuda:0") == "torch"
+    pred, left, curr, fine = _scene(1, 20, 20, torch.float32, seed=3)
+    assert torch.equal(graph_laplacian_loss(pred, left, curr, fine, patch_size=10),
+                       graph_laplacian_loss(pred, left, curr, fine, patch_size=10,
+                                            backend=resolve_backend("auto", "cpu")))
+    with pytest.raises(ValueError, match="CPU only.*cuda"):
+        resolve_backend("numba", "cuda")
+    monkeypatch.setattr(numba_cpu, "available", lambda: False)
+    assert resolve_backend("auto", "cpu") == "torch"
+    with pytest.raises(ValueError, match="needs numba"):
+        graph_laplacian_loss(pred, left, curr, fine, patch_size=10, backend="numba")
+
+
+@pytest.mark.parametrize("backend", ["cuda", "Numba", None, ""])
+def test_unknown_backend_raises_with_the_names(backend):
+    pred, left, curr, fine = _scene(1, 10, 10, torch.float32)
+    with pytest.raises(ValueError, match="backend must be one of 'auto', 'reference'") as error:
+        graph_laplacian_loss(pred, left, curr, fine, patch_size=5, backend=backend)
+    assert all(repr(name) in str(error.value) for name in BACKENDS)
+    with pytest.raises(ValueError, match="backend"):
+        GraphLaplacianLayer(backend=backend)
+
+
+def test_layer_holds_and_uses_its_backend():
+    layer = GraphLaplacianLayer(patch_size=10, backend="windows")
+    assert layer.backend == "windows" and "backend='windows'" in repr(layer)
+    pred, left, curr, fine = _scene(1, 20, 40, torch.float32, seed=12)
+    windowed = graph_laplacian_loss(pred, left, curr, fine, patch_size=10, backend="windows")
+    assert torch.equal(layer(pred, left, curr, fine), windowed)
+    assert GraphLaplacianLayer().backend == "auto"
+
+
+def test_layers_exports_the_three_faces_and_the_reference():
+    assert layers.graph_laplacian_loss is graph_laplacian_loss
+    assert layers.GraphLaplacianLayer is GraphLaplacianLayer
+    assert layers.graph_laplacian_reference is graph_laplacian_reference

@@ -12,17 +12,17 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from zole.checkpoint import (DEFAULT_CHECKPOINT, NonFiniteWeightsError, load_checkpoint,
-                             save_checkpoint)
+from zole.checkpoint import (DEFAULT_CHECKPOINT, NonFiniteWeightsError, export_checkpoint,
+                             load_checkpoint, save_checkpoint)
 from zole.cli import run_cli
 from zole.inference import adapted_size, predict, predict_tensor, resample
 from zole.models import build_model
-from zole.onnx.export import (META_MEAN_RIGHT, TRACE_SIZE, export_checkpoint, export_network,
-                              export_onnx)
+from zole.onnx.export import META_MEAN_RIGHT, TRACE_SIZE, export_network, export_onnx
 from zole.onnx.pipeline import RESIZE_ATTRIBUTES
 from zole.onnx_runtime import (DEPLOY_INPUTS, DEPLOY_OUTPUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH,
                                META_GRAPH, META_MEAN, META_PROVENANCE, META_WIDTH, RAW_INPUTS,
                                StereoSession)
+from zole.zoom import rescaled
 
 TOLERANCE_PX = 1e-3  # max |onnxruntime - PyTorch| disparity
 EXPORT_TOOL = Path(__file__).resolve().parents[2] / "tools" / "export_onnx.py"
@@ -223,3 +223,36 @@ def test_shipped_model_matches_pytorch(tmp_path):
     for size in ((120, 150), (64, 64)):
         left, right = stereo_pair(*size, seed=9)
         assert np.abs(session.run(left, right) - predict(model, left, right)).max() < TOLERANCE_PX
+
+
+@pytest.fixture(scope="module", params=["random", "shipped"])
+def zoom_models(request, tmp_path_factory):
+    """A small random DispNetC (peak 10 px: well conditioned at 500 x 741) and the shipped one."""
+    if request.param == "shipped":
+        if not DEFAULT_CHECKPOINT.is_file():
+            pytest.skip(f"the shipped model {DEFAULT_CHECKPOINT} is not written yet")
+        model = load_checkpoint()
+    else:
+        model = realistic_model(width=0.125, seed=11, peak=10.0)
+    path = export_onnx(model, tmp_path_factory.mktemp("zoom") / f"{request.param}.onnx")
+    return model, StereoSession(path, threads=1)
+
+
+@pytest.mark.parametrize("zoom", [1.5, 2.0])
+def test_zoom_matches_pytorch_on_a_phone_sized_pair(zoom_models, zoom, torch_generic_kernels):
+    """Eq. (1) in onnxruntime (StereoSession.predict, tools/infer_onnx.py --zoom) and in PyTorch
+    (zole.zoom.rescaled of predict_tensor), on a 500 x 741 pair. The graph takes uint8 images,
+    so PyTorch's network gets the zoomed pair rounded as well; fed unrounded, its disparity
+    differs by the rounding's effect (about 0.015 px for the shipped model), not by the zoom."""
+    model, session = zoom_models
+    left, right = stereo_pair(500, 741, seed=3)
+
+    def uint8_network(left, right):
+        return predict_tensor(model, left.clamp(0, 255).round(), right.clamp(0, 255).round())
+
+    expected = rescaled(uint8_network, zoom)(
+        *(torch.from_numpy(view).permute(2, 0, 1)[None].float() for view in (left, right)))
+    got = session.predict(left, right, zoom=zoom)
+    assert got.shape == (500, 741)
+    assert np.abs(expected).max() > 3.0  # non-trivial disparities
+    assert np.abs(got - expected[0, 0].numpy()).max() < TOLERANCE_PX

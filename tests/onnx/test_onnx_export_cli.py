@@ -7,7 +7,7 @@ import onnx
 import pytest
 import torch
 
-import zole.onnx.export as export_module
+import zole.checkpoint
 from zole.checkpoint import DEFAULT_CHECKPOINT, save_checkpoint
 from zole.cli import run_cli
 from zole.models import build_model
@@ -44,7 +44,7 @@ def test_exports_deploy_raw_and_static(main, checkpoint, tmp_path, capsys):
 
 
 def test_user_errors_in_process(main, checkpoint, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(export_module, "DEFAULT_CHECKPOINT", tmp_path / "zole_dispnetc.pt")
+    monkeypatch.setattr(zole.checkpoint, "DEFAULT_CHECKPOINT", tmp_path / "zole_dispnetc.pt")
     cases = [
         (["--output", str(tmp_path / "a.onnx")], "(the shipped model is written by the training"),
         (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.pt")],

@@ -8,9 +8,9 @@ import onnx
 import pytest
 import torch
 
-from zole.checkpoint import load_any, save_checkpoint
+from zole.checkpoint import export_checkpoint, load_any, save_checkpoint
 from zole.models import build_model
-from zole.onnx.export import export_checkpoint, export_onnx
+from zole.onnx.export import export_onnx
 from zole.onnx.quantize import QUANTIZED_OPS, evaluate_quantization, quantize_int8
 from zole.onnx_runtime import META_ARCH, META_QUANTIZATION, StereoSession
 

@@ -13,11 +13,13 @@ import torch
 from onnx import TensorProto, helper
 
 import zole.io
+from zole.baselines import pairwise_predictor
 from zole.cli import UserError
 from zole.io import KITTI_DISPARITY_SCALE, MIN_INPUT_SIZE, read_kitti_disparity, read_pfm
 from zole.models import build_model
 from zole.onnx.export import export_onnx
 from zole.onnx_runtime import OnnxModelError, StereoSession, find_pairs, write_disparity
+from zole.zoom import rescaled, resample
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +39,8 @@ def test_imports_without_torch():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                             timeout=120)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == "['zole', 'zole.cli', 'zole.io', 'zole.onnx_runtime']"
+    assert result.stdout.strip() == ("['zole', 'zole.cli', 'zole.io', 'zole.onnx_runtime', "
+                                     "'zole.zoom']")
 
 
 def test_writers_read_back_with_zole_io(tmp_path):
@@ -88,20 +91,51 @@ def test_find_pairs(tmp_path):
         find_pairs(tmp_path / "absent", tmp_path / "a" / "right")
 
 
-def test_zoom_is_resize_run_resize_back(deploy_model):
+def _batch(image):
+    return image.transpose(2, 0, 1)[None].astype(np.float32)
+
+
+def test_zoom_is_resample_run_resample_back(deploy_model):
+    """Eq. (1) in the runtime: both views resampled by r (antialiased bilinear, zole.zoom) and
+    rounded to the graph's uint8, run, the disparity resampled back and divided by r."""
     session = StereoSession(deploy_model, threads=1)
     rng = np.random.default_rng(1)
     left = cv2.resize(rng.integers(0, 256, (22, 32, 3), dtype=np.uint8), (96, 66))
     right = np.ascontiguousarray(np.roll(left, -3, axis=1))
-    zoomed = [cv2.resize(view, (144, 99), interpolation=cv2.INTER_LINEAR)
+    zoomed = [np.rint(resample(_batch(view), (99, 144)))[0].transpose(1, 2, 0).astype(np.uint8)
               for view in (left, right)]
-    expected = cv2.resize(session.run(*zoomed), (96, 66), interpolation=cv2.INTER_LINEAR) / 1.5
+    expected = resample(session.run(*zoomed)[None, None], (66, 96))[0, 0] / 1.5
     got = session.predict(left, right, zoom=1.5)
     assert got.shape == (66, 96) and got.dtype == np.float32
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
     assert not np.allclose(got, session.predict(left, right))
+    # shrinking (r < 1, and the disparity back at r > 1) is antialiased, unlike cv2's LINEAR
+    fine = session.run(*zoomed)
+    cv2_back = cv2.resize(fine, (96, 66), interpolation=cv2.INTER_LINEAR) / 1.5
+    assert np.abs(got - cv2_back).max() > 1e-3
     with pytest.raises(ValueError, match="zoom must be a positive finite number"):
         session.predict(left, right, zoom=0)
+    with pytest.raises(ValueError, match="resolution must be two positive ints"):
+        session.predictor(resolution=(0, 64))
+    with pytest.raises(UserError, match=re.escape("the images at 60x50 are 60x50")):
+        session.predict(left, right, resolution=(50, 60))
+
+
+@pytest.mark.parametrize("zoom, resolution", [(1.5, None), (2.0, None), (0.75, None),
+                                              (1.0, (80, 130)), (1.25, (70, 100))])
+def test_runtime_zoom_is_the_pytorch_operator(deploy_model, torch_generic_kernels, zoom,
+                                              resolution):
+    """tools/infer_onnx.py --zoom (numpy resampling) and zole.zoom.rescaled of the same graph
+    with PyTorch's resampling, as tools/evaluate.py ran ONNX models: the same disparity."""
+    session = StereoSession(deploy_model, threads=1)
+    left, right = (cv2.resize(np.random.default_rng(seed).integers(0, 256, (30, 40, 3),
+                                                                   dtype=np.uint8), (150, 100))
+                   for seed in (2, 3))
+    with_torch = rescaled(pairwise_predictor(session.run), zoom, resolution)(
+        *(torch.from_numpy(_batch(view)) for view in (left, right)))[0, 0].numpy()
+    got = session.predict(left, right, zoom=zoom, resolution=resolution)
+    assert got.shape == (100, 150)
+    np.testing.assert_array_equal(got, with_torch)
 
 
 def test_session_refuses_bad_models_and_inputs(tmp_path, deploy_model):

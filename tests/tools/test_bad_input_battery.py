@@ -75,7 +75,7 @@ def inputs(tmp_path_factory):
     base = tmp_path_factory.mktemp("battery")
     inputs, out = base / "IN", base / "OUT"
     for sub in ("L", "R", "tiny", "twins/left", "twins/right", "data/left", "data/right",
-                "data/disp"):
+                "data/disp", "run"):
         (inputs / sub).mkdir(parents=True)
     out.mkdir()
     rng = np.random.default_rng(0)
@@ -87,6 +87,9 @@ def inputs(tmp_path_factory):
         cv2.imwrite(str(inputs / path), image[:8, :8])
     np.save(inputs / "data" / "disp" / "p.npy", np.full((64, 96), 3.0, np.float32))
     (inputs / "notes.txt").write_text("not a folder")
+    # a run folder (its files are inputs too: a refused run must leave them as they were)
+    (inputs / "run" / "log.jsonl").write_text('{"iteration": 1, "loss": 1.0}\n')
+    (inputs / "run" / "last.pt").write_bytes(b"not a checkpoint")
     torch.manual_seed(0)
     model = build_model("DispNetC", width=0.125).eval()
     export_onnx(model, inputs / "m.onnx")
@@ -154,9 +157,31 @@ def test_the_torch_tools(inputs):
         ("convert_checkpoint.py", [checkpoint, out], f"{out}: unknown checkpoint extension", []),
         ("pretrain.py", ["--device", "cuda", "--out", out / "pre"], "--device cuda",
          [out / "pre"]),
-        ("train_zole.py", ["--out", i / "notes.txt"], f"{i / 'notes.txt'}: File exists", []),
-        ("train_zole.py", ["--target-fraction", "2", "--out", out / "zole"], "target_fraction",
+        ("pretrain.py", ["--device", "bogus", "--out", out / "pre"], "--device bogus: not a device",
+         [out / "pre"]),
+        ("pretrain.py", ["--iterations", "-1", "--out", out / "pre"], "--iterations must be >= 1",
+         [out / "pre"]),
+        ("pretrain.py", ["--batch-size", "0", "--out", out / "pre"], "--batch-size must be >= 1",
+         [out / "pre"]),
+        ("pretrain.py", ["--out", i / "notes.txt"], f"--out {i / 'notes.txt'} is a file, not a folder",
+         []),
+        ("pretrain.py", ["--out", i / "run"], f"--out {i / 'run'} already holds a run (last.pt, "
+         "log.jsonl): continue it with --resume, or start it afresh with --overwrite", []),
+        ("pretrain.py", ["--out", i / "run", "--resume"], f"{i / 'run' / 'last.pt'}: not a readable",
+         []),
+        ("train_zole.py", ["--out", i / "notes.txt"], f"--out {i / 'notes.txt'} is a file, not a folder",
+         []),
+        ("train_zole.py", ["--target-fraction", "2", "--out", out / "zole"],
+         "--target-fraction must be a number with 0 < F < 1, got 2.0", [out / "zole"]),
+        ("train_zole.py", ["--iterations", "-3", "--out", out / "zole"], "--iterations must be >= 1",
          [out / "zole"]),
+        ("train_zole.py", ["--zoom", "0", "--out", out / "zole"], "--zoom must be > 0",
+         [out / "zole"]),
+        ("train_zole.py", ["--resume", "--overwrite", "--out", out / "zole"],
+         "--resume and --overwrite", [out / "zole"]),
+        ("train_zole.py", ["--resume", "--out", out / "zole"],
+         f"--resume: {out / 'zole' / 'last.pt'} does not exist", [out / "zole"]),
+        ("train_zole.py", ["--out", i / "run"], f"--out {i / 'run'} already holds a run", []),
         ("make_pairs.py", ["--count", "0", "--output", out / "pairs"], "--count",
          [out / "pairs"]),
         ("make_pairs.py", ["--count", "1", "--output", i / "notes.txt"],

@@ -1,34 +1,47 @@
-"""Algorithm 1 end to end on tiny data: modes, batch mix, test scale, exact resume, NaN guard,
-DDP equivalence."""
+"""Algorithm 1 end to end on tiny data: presets, modes, batch mix, test scale, exact resume
+(and what it refuses), NaN guard, SIGTERM, DDP equivalence."""
 import argparse
+import dataclasses
+import hashlib
 import json
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 import torch
 
 from zole.checkpoint import load_checkpoint, read_checkpoint
-from zole.cli import add_dataclass_arguments
+from zole.cli import UserError
 from zole.config import ZoleConfig
 from zole.data import MixedStereo
 from zole.evaluation import model_predictor
 from zole.training import zole_train
 from zole.training.engine import TrainingDiverged
 from zole.training.stream import BatchStream
-from zole.training.zole_train import ZoleRun, resolve_run, train_zole
+from zole.training.zole_train import ZoleRun, cpu_preset, resolve_run, train_zole
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def _run(argv):
+def _parser():
     parser = argparse.ArgumentParser()
-    add_dataclass_arguments(parser, ZoleRun)
-    return resolve_run(parser.parse_args(argv))
+    zole_train.add_arguments(parser)  # as tools/train_zole.py builds it
+    return parser
+
+
+def _run(argv):
+    return resolve_run(_parser().parse_args(argv))
+
+
+def _digest(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
 
 
 def _weights(path):
@@ -44,8 +57,24 @@ def test_defaults_are_the_papers():
     assert _run(["--preset", "cpu", "--iterations", "7"]).zole.iterations == 7  # flags beat the preset
 
 
+def test_the_preset_is_cpu_unless_paper_is_asked_for():
+    # any flag at all used to switch to the paper's values; `make demo` gives none
+    for argv in ([], ["--seed", "1"], ["--mode", "zole-s", "--lr", "1e-4"]):
+        run = _run(argv)
+        assert run.preset == "cpu" and run == dataclasses.replace(
+            cpu_preset(ZoleRun()), seed=run.seed, zole=run.zole), argv
+        assert (run.zole.iterations, run.image_size, run.num_target) == (360, (320, 320), 400)
+    paper = _run(["--preset", "paper", "--seed", "1"])
+    assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)
+    shown = " ".join(_parser().format_help().split())
+    assert "(default: cpu)" in shown and "default: paper" not in shown
+    assert "--iterations ITERATIONS (default: 360; --preset paper: 10000)" in shown
+    assert "--zoom ZOOM (default: 1.5) " in shown  # the same in both presets: said once
+    assert "(default: the shipped zole_dispnetc.pt) --target" in shown  # no "(default: None)" after it
+
+
 def test_batch_mix_and_test_scale_defaults_are_the_papers_in_both_presets():
-    for run in (_run([]), _run(["--preset", "cpu"])):
+    for run in (_run(["--preset", "paper"]), _run(["--preset", "cpu"])):
         assert run.zole.batch_mix == "fraction"
         assert run.zole.target_fraction == pytest.approx(1900 / 9900)  # 0.19
         assert run.zole.test_scale == pytest.approx(1024 / 768)
@@ -94,10 +123,32 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     assert shuffle and not isinstance(train, MixedStereo)
 
 
-def test_bad_target_fraction_is_one_line(tiny_checkpoint, tiny_args, tmp_path):
-    with pytest.raises(ValueError, match="target_fraction"):
-        train_zole(_run(tiny_args(tiny_checkpoint, tmp_path, "--target-fraction", "1")), argv=["test"],
-                   progress=False)
+@pytest.mark.parametrize("flags, message", [
+    (["--target-fraction", "1"], "--target-fraction must be a number with 0 < F < 1, got 1.0"),
+    (["--iterations", "-3"], "--iterations must be >= 1, got -3"),
+    (["--iterations", "0"], "--iterations must be >= 1, got 0"),
+    (["--zoom", "0"], "--zoom must be > 0, got 0.0"),
+    (["--zoom", "-1.5"], "--zoom must be > 0"),
+    (["--batch-size", "0"], "--batch-size must be >= 1"),
+    (["--device", "bogus"], "--device bogus: not a device"),
+    (["--resume", "--overwrite"], "--resume and --overwrite"),
+])
+def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
+    out = tmp_path / "out"
+    with pytest.raises(UserError, match="^" + re.escape(message)):
+        train_zole(_run(tiny_args(tiny_checkpoint, out, *flags)), argv=["test"], progress=False)
+    assert not out.exists()
+
+
+def test_a_zoom_below_one_warns(tiny_args, tmp_path, capsys):
+    run = _run(tiny_args(str(tmp_path / "absent.pt"), tmp_path / "out", "--zoom", "0.5"))
+    with pytest.raises(FileNotFoundError):  # warned first, then stopped by the checkpoint
+        train_zole(run, argv=["test"], progress=False)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == ["warning: --zoom 0.5 < 1 shrinks the pairs for the pseudo ground truth (eq. 1), "
+                     "the opposite of the paper's zoom-in (1.5)"]
+    _run(tiny_args(str(tmp_path / "absent.pt"), tmp_path / "out", "--zoom", "1"))
+    assert capsys.readouterr().err == ""
 
 
 def test_validation_feeds_the_network_at_the_test_scale(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
@@ -166,19 +217,65 @@ def test_pixel_graph_normalization_divides_the_graph_term_by_the_patch_pixels(
     assert logged["pixel"]["graph"] == pytest.approx(logged["patch"]["graph"] / 64, rel=1e-4)
 
 
-def test_resume_is_exact(tiny_checkpoint, tiny_args, tmp_path):
+def test_resume_is_exact_and_refuses_other_settings(tiny_checkpoint, tiny_args, tmp_path):
     straight = _run(tiny_args(tiny_checkpoint, tmp_path / "straight", "--iterations", "4"))
     train_zole(straight, argv=["test"], progress=False)
-    split = _run(tiny_args(tiny_checkpoint, tmp_path / "split", "--iterations", "4"))
+    split_dir = tmp_path / "split"
+    # validated at 1, 2, 3 here and at 4 after the resume, against 2 and 4 straight: --val-every
+    # may change on --resume because it never changes the weights
+    split = _run(tiny_args(tiny_checkpoint, split_dir, "--iterations", "4", "--val-every", "1"))
     _, first = train_zole(split, argv=["test"], stop_after=3, progress=False)
     assert first.stopped_early and first.iteration == 3
-    _, second = train_zole(_run(tiny_args(tiny_checkpoint, tmp_path / "split", "--iterations", "4", "--resume")),
-                           argv=["test"], progress=False)
+    with open(split_dir / "log.jsonl", "a") as handle:  # what a kill after the save would leave
+        handle.write('{"iteration": 4, "loss": 9.0}\n{"iteration": 5, "l')
+    with open(split_dir / "validation.jsonl", "a") as handle:
+        handle.write('{"iteration": 4, "psnr": 9.0, "best": false}\n')
+    before = _digest(split_dir)
+    again = lambda *flags: _run(tiny_args(tiny_checkpoint, split_dir, "--iterations", "4", *flags))  # noqa: E731
+    with pytest.raises(UserError, match=r"already holds a run \(last.pt, best.pt, log.jsonl, "
+                                        r"validation.jsonl\): continue it with --resume, or start "
+                                        r"it afresh with --overwrite"):
+        train_zole(again(), argv=["test"], progress=False)
+    with pytest.raises(UserError) as refused:
+        train_zole(again("--resume", "--batch-size", "2", "--lr", "1e-4", "--preset", "paper"),
+                   argv=["test"], progress=False)
+    message = str(refused.value)
+    assert message.startswith(f"--resume: {split_dir / 'last.pt'} was trained with other settings: ")
+    for difference in ("--batch-size 4 (the run) vs 2 (now)", "--lr 5e-05 (the run) vs 0.0001 (now)",
+                       "--proxy-max-disparity 32 (the run) vs 64 (now)", "(the run used --preset cpu)",
+                       "may change only --iterations, --val-every, --threads, --device;"):
+        assert difference in message, difference
+    assert _digest(split_dir) == before  # refused runs change nothing, config.json included
+    _, second = train_zole(again("--resume", "--val-every", "3"), argv=["test"], progress=False)
     assert second.iteration == 4
-    a, b = _weights(tmp_path / "straight" / "last.pt"), _weights(tmp_path / "split" / "last.pt")
+    a, b = _weights(tmp_path / "straight" / "last.pt"), _weights(split_dir / "last.pt")
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+    logged = [json.loads(line)["iteration"] for line in open(split_dir / "log.jsonl")]
+    validated = [json.loads(line)["iteration"] for line in open(split_dir / "validation.jsonl")]
+    assert logged == [1, 2, 3, 4] and validated == [0, 1, 2, 3, 4]
+    assert json.load(open(split_dir / "config.json"))["zole"]["val_every"] == 3
+    assert sorted(os.listdir(split_dir)) == ["best.pt", "command.sh", "config.json", "last.pt",
+                                             "log.jsonl", "validation.jsonl"]  # no lock, no .tmp
+
+
+def test_overwrite_starts_the_folder_afresh(tiny_checkpoint, tiny_args, tmp_path):
+    (tmp_path / "log.jsonl").write_text('{"iteration": 7, "loss": 1.0}\n')
+    (tmp_path / "results.md").write_text("an old report")
+    train_zole(_run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "1", "--val-every", "0",
+                              "--overwrite")), argv=["test"], progress=False)
+    assert [json.loads(line)["iteration"] for line in open(tmp_path / "log.jsonl")] == [1]
+    assert not (tmp_path / "results.md").exists()
+
+
+def test_a_huge_learning_rate_ends_in_the_divergence_message(tiny_checkpoint, tiny_args, tmp_path):
+    # it used to end in "GraphLaplacian: fine contains NaN or inf"
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "4", "--lr", "1e6"))
+    with pytest.raises(TrainingDiverged, match="^training diverged at iteration 1: the zoomed pseudo "
+                                               "ground truth D \\(eq. 1\\) became NaN or inf"):
+        train_zole(run, argv=["test"], progress=False)
+    assert not (tmp_path / "last.pt").exists()  # no checkpoint of the diverged weights
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
@@ -192,11 +289,35 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_checkpoint, tiny_arg
 
     monkeypatch.setattr(zole_train, "weighted_l1_loss", poisoned)
     run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "5"))
-    with pytest.raises(TrainingDiverged, match="iteration 2"):
+    with pytest.raises(TrainingDiverged, match=f"^training diverged at iteration 2: the loss .* the "
+                                               f"last good checkpoint, {tmp_path / 'last.pt'} "
+                                               f"\\(iteration 2\\), is kept"):
         train_zole(run, argv=["test"], progress=False)
     saved = read_checkpoint(tmp_path / "last.pt")
     assert saved["training_state"]["iteration"] == 2
     assert all(torch.isfinite(v).all() for v in saved["state_dict"].values())
+
+
+def test_sigterm_saves_last_pt_and_exits_143(tiny_checkpoint, tiny_args, tmp_path):
+    args = tiny_args(tiny_checkpoint, tmp_path, "--iterations", "100000", "--val-every", "0", "--no-report")
+    tool = subprocess.Popen([sys.executable, os.path.join(ROOT, "tools", "train_zole.py"), *args],
+                            env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        began = time.monotonic()
+        while not (tmp_path / "log.jsonl").exists() or not (tmp_path / "log.jsonl").read_text():
+            assert tool.poll() is None and time.monotonic() - began < 240, tool.communicate()[1][-2000:]
+            time.sleep(0.2)
+        tool.send_signal(signal.SIGTERM)
+        out, err = tool.communicate(timeout=240)
+    finally:
+        if tool.poll() is None:
+            tool.kill()
+            tool.communicate()
+    assert tool.returncode == 143, err[-2000:]
+    done = read_checkpoint(tmp_path / "last.pt")["training_state"]["iteration"]
+    assert done >= 1 and f"stopped at iteration {done}" in out
+    assert not (tmp_path / "train.lock").exists()
 
 
 def _free_port():

@@ -13,15 +13,15 @@ back by name.
 ``export_onnx`` writes either that network (``raw=True``) or ``zole.onnx.pipeline.deploy_model``
 of it, with ``metadata_props`` (``zole.onnx_runtime.META_*``, and ``META_MEAN_RIGHT``): graph kind,
 arch, width, the left and the right image's means, provenance (the checkpoint metadata, JSON),
-layout and quantisation. A model with NaN / inf weights is refused. ``export_checkpoint`` is
-``tools/export_onnx.py``: a checkpoint in any format of ``zole.checkpoint.FORMATS`` (default:
-the shipped one) to ``.onnx``, optionally int8-quantised (``zole.onnx.quantize``).
+layout and quantisation. A model with NaN / inf weights is refused. A checkpoint file in any
+format becomes ``.onnx`` (optionally int8-quantised, ``zole.onnx.quantize``) in
+``zole.checkpoint.export_checkpoint`` (``tools/export_onnx.py``): the format registry is above
+this package, which imports only ``zole.pt_format`` of the weights modules.
 """
 from __future__ import annotations
 
 import io
 import json
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Mapping, Optional, Tuple
@@ -31,19 +31,18 @@ import onnx
 import torch
 from torch import nn
 
-from zole.checkpoint import DEFAULT_CHECKPOINT, atomic_write, check_finite, load_any
 from zole.inference import adapted_size
-from zole.models import build_model
+from zole.io import atomic_write
 from zole.models.dispnet import INPUT_MULTIPLE
 from zole.onnx.optimize import optimize_for_cpu
 from zole.onnx.pipeline import RESIZE_OPSET, deploy_model
 from zole.onnx_runtime import (DEPLOY_LAYOUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH, META_GRAPH,
                                META_LAYOUT, META_MEAN, META_PROVENANCE, META_QUANTIZATION,
                                META_WIDTH, RAW_INPUTS, RAW_LAYOUT, RAW_OUTPUT)
+from zole.pt_format import check_finite
 
 __all__ = ["DEFAULT_OPSET", "TRACE_SIZE", "QUANTIZATION_NONE", "DEFAULT_CALIBRATION_PAIRS",
-           "META_MEAN_RIGHT", "export_network", "export_onnx", "export_checkpoint",
-           "set_metadata"]
+           "META_MEAN_RIGHT", "export_network", "export_onnx", "set_metadata"]
 
 # Opset 18: the first with Resize antialias (needed by the deploy pipeline); onnxruntime 1.14+.
 DEFAULT_OPSET = RESIZE_OPSET
@@ -172,36 +171,3 @@ def export_onnx(model: nn.Module, path, raw: bool = False, opset: int = DEFAULT_
     with atomic_write(path) as temporary:
         onnx.save(exported, str(temporary))
     return path
-
-
-def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: int = DEFAULT_OPSET,
-                      size: Optional[Tuple[int, int]] = None, quantize: Optional[str] = None,
-                      calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS) -> Path:
-    """``tools/export_onnx.py``: the checkpoint (default ``DEFAULT_CHECKPOINT``, any format of
-    ``zole.checkpoint.FORMATS``) exported to ``output``; ``quantize="int8"`` adds static QDQ
-    quantisation calibrated on ``calibration_pairs`` PhoneStereo("train") pairs."""
-    output = Path(output)
-    if output.suffix.lower() != ".onnx":
-        raise ValueError(f"{output}: the output of an ONNX export must end in .onnx")
-    if quantize not in (None, QUANTIZATION_NONE, "int8"):
-        raise ValueError(f"quantize must be 'int8' or None, got {quantize!r}")
-    checkpoint = DEFAULT_CHECKPOINT if checkpoint is None else Path(checkpoint)
-    if not Path(checkpoint).is_file():
-        raise FileNotFoundError(f"checkpoint not found: {checkpoint}"
-                                + (" (the shipped model is written by the training; pass "
-                                   "--checkpoint)" if checkpoint == DEFAULT_CHECKPOINT else ""))
-    state_dict, config, provenance = load_any(checkpoint)
-    model = build_model(config["arch"], width=config["width"])
-    model.load_state_dict(state_dict)
-    provenance = {**provenance, "exported_from": Path(checkpoint).name}
-    if quantize in (None, QUANTIZATION_NONE):
-        return export_onnx(model, output, raw=raw, opset=opset, size=size, metadata=provenance)
-    if raw:
-        raise ValueError("int8 quantisation takes the deploy pipeline (its preprocessing and "
-                         "resizing stay float); drop --raw")
-    # Imported here: onnxruntime.quantization pulls in sympy (seconds of import time).
-    from zole.onnx.quantize import quantize_int8
-    with tempfile.TemporaryDirectory(prefix="zole_onnx_") as folder:
-        float_model = export_onnx(model, Path(folder) / "float32.onnx", opset=opset, size=size,
-                                  metadata=provenance, fold_weights=True)
-        return quantize_int8(float_model, output, calibration_pairs=calibration_pairs)

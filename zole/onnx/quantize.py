@@ -35,9 +35,9 @@ import onnx
 from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
                                       QuantType, quantize_static)
 
-from zole.checkpoint import atomic_write
 from zole.data import PhoneStereo
 from zole.data.phone import PhoneGroundTruth
+from zole.io import atomic_write
 from zole.metrics import epe
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS
 from zole.onnx.pipeline import DEPLOY_NODE_PREFIX

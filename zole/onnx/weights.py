@@ -26,12 +26,12 @@ import torch
 from google.protobuf.message import DecodeError
 from onnx import numpy_helper
 
-from zole.checkpoint import CheckpointError, Loaded
 from zole.models import build_model
 from zole.onnx.export import META_MEAN_RIGHT
 from zole.onnx.optimize import unfold_weights
 from zole.onnx.pipeline import MEAN_INITIALIZER
 from zole.onnx_runtime import META_ARCH, META_MEAN, META_PROVENANCE, META_WIDTH
+from zole.pt_format import CheckpointError, Loaded
 
 __all__ = ["QUANTIZED_SUFFIX", "read_onnx_weights"]
 

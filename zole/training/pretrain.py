@@ -3,27 +3,31 @@
 Six-scale L1 on NaN-masked, Downsampled ground truth with loss weights 0.2 .. 1.0, NegReLU,
 Adam (0.9, 0.999, eps 1e-4), weight decay 4e-4 where the prototxt's decay_mult is 1, and a
 multistep schedule: ``prototxt_ref/DispNetC_train.prototxt`` / ``DispNetC_solver.prototxt``.
-``--preset cpu`` sizes it for a 2-core machine (the shipped checkpoint's recipe).
+``--preset cpu``, the default, sizes it for a 2-core machine (the shipped checkpoint's recipe);
+``--preset paper`` is the published recipe. The dataclasses' own defaults are the paper's.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 
-from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
+from zole.cli import (UserError, add_dataclass_arguments, dataclass_from_arguments, to_jsonable,
+                      write_resolved_config)
 from zole.config import PretrainConfig
 from zole.data import InMemoryCache, RandomCrop, SyntheticAugment
 from zole.data.factory import KINDS, make_dataset
 from zole.evaluation import evaluate, model_predictor
 from zole.models import VIEWS, build_model, compute_channel_mean
 
-from .engine import Trainer, build_optimizer, learning_rate, setup_distributed
+from .engine import (RESUMABLE, RunFolder, Trainer, all_finite, build_optimizer,
+                     finite_predictions, learning_rate, setup_distributed)
 from .losses import multiscale_l1_loss
 from .stream import BatchStream
 
@@ -44,10 +48,16 @@ class PretrainRun:
     out: str = field(default="runs/pretrain", metadata={"help": "output folder"})
     seed: int = field(default=0, metadata={"help": "seed of initialisation and data order"})
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
-    resume: bool = field(default=False, metadata={"help": "continue from OUT/last.pt"})
+    resume: bool = field(default=False, metadata={"help": "continue the run in OUT from OUT/last.pt; "
+                                                          "only --iterations, --lr-steps (the schedule), --val-every, "
+                                                          "--threads and --device may differ from the run's settings"})
+    overwrite: bool = field(default=False, metadata={"help": "start OUT afresh: delete the run it holds (last.pt, "
+                                                             "best.pt, the logs) once this one is set up"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default; 1 is "
                                                        "fastest on a machine whose cores are busy)"})
-    preset: str = field(default="paper", metadata={"help": "paper: the published recipe; cpu: sized for 2 cores",
+    preset: str = field(default="paper", metadata={"help": "cpu: sized for 2 cores, the shipped checkpoint's recipe; "
+                                                           "paper: the published recipe. Other flags override "
+                                                           "the preset's values",
                                                    "choices": ("paper", "cpu")})
 
 
@@ -61,15 +71,53 @@ def cpu_preset(run: PretrainRun) -> PretrainRun:
     recipe = dataclasses.replace(run.recipe, batch_size=4, crop=(256, 256), iterations=16_000,
                                  lr_steps=(8_000, 11_000, 13_500, 15_000),
                                  solver=dataclasses.replace(run.recipe.solver, lr=4e-4))
-    return dataclasses.replace(run, recipe=recipe, width=0.25, num_pairs=4000, val_every=1000)
+    return dataclasses.replace(run, recipe=recipe, width=0.25, num_pairs=4000, val_every=1000,
+                               preset="cpu")
+
+
+# Without --preset a run is the CPU preset's, whatever other flags are given: the same rule as
+# tools/train_zole.py (which needs it for `make demo`).
+DEFAULT_PRESET = "cpu"
+
+
+def presets() -> Dict[str, PretrainRun]:
+    return {"cpu": cpu_preset(PretrainRun()), "paper": PretrainRun()}
+
+
+def add_arguments(parser) -> None:
+    """The flags of PretrainRun; --help shows the default preset's values and the other's."""
+    runs = presets()
+    default = runs.pop(DEFAULT_PRESET)
+    add_dataclass_arguments(parser, PretrainRun, defaults=default, presets=runs)
 
 
 def resolve_run(args) -> PretrainRun:
-    """Defaults, then the preset, then every flag given on the command line."""
-    base = PretrainRun()
-    if getattr(args, "preset", None) == "cpu":
-        base = dataclasses.replace(cpu_preset(base), preset="cpu")
+    """The preset's values (--preset, default cpu), then every flag given on the command line."""
+    base = presets()[getattr(args, "preset", None) or DEFAULT_PRESET]
     return dataclass_from_arguments(PretrainRun, args, base)
+
+
+def _check(run: PretrainRun) -> None:
+    """The flags, before any work: the data alone takes a minute to build."""
+    recipe = run.recipe
+    for flag, value, least in (("--iterations", recipe.iterations, 1),
+                               ("--batch-size", recipe.batch_size, 1),
+                               ("--val-every", run.val_every, 0), ("--val-pairs", run.val_pairs, 1),
+                               ("--threads", run.threads, 0)):
+        if value < least:
+            raise UserError(f"{flag} must be >= {least}, got {value}")
+    if run.num_pairs is not None and run.num_pairs < 1:
+        raise UserError(f"--num-pairs must be >= 1, got {run.num_pairs}")
+    if not (math.isfinite(run.width) and run.width > 0):
+        raise UserError(f"--width must be > 0, got {run.width}")
+    if not (math.isfinite(recipe.solver.lr) and recipe.solver.lr > 0):
+        raise UserError(f"--lr must be > 0, got {recipe.solver.lr}")
+    if any(size < 64 or size % 64 for size in recipe.crop):
+        raise UserError(f"--crop {recipe.crop[0]} {recipe.crop[1]}: DispNetC needs positive "
+                        f"multiples of 64")
+    if run.dataset.startswith("synthetic") and any(c > s for c, s in zip(recipe.crop, run.image_size)):
+        raise UserError(f"--crop {recipe.crop[0]} {recipe.crop[1]} is larger than --image-size "
+                        f"{run.image_size[0]} {run.image_size[1]}")
 
 
 def git_commit() -> str:
@@ -101,10 +149,21 @@ def _disparity_errors(metrics: dict) -> dict:
 
 def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, progress: bool = True):
     """Train and return the Trainer's RunResult; writes OUT/{config.json, command.sh,
-    log.jsonl, validation.jsonl, last.pt, best.pt}."""
+    log.jsonl, validation.jsonl, last.pt, best.pt}. The flags and OUT are checked first
+    (``RunFolder``: a run already there needs --resume or --overwrite)."""
+    _check(run)
+    dist_info = setup_distributed(run.device)
+    if run.recipe.batch_size % dist_info.world_size:
+        raise UserError(f"--batch-size {run.recipe.batch_size} must be a multiple of the "
+                        f"{dist_info.world_size} processes")
+    with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), RESUMABLE,
+                   active=dist_info.is_main) as folder:
+        return _pretrain(run, folder, dist_info, argv, stop_after, progress)
+
+
+def _pretrain(run: PretrainRun, folder: RunFolder, dist_info, argv, stop_after, progress):
     if run.threads:
         torch.set_num_threads(run.threads)
-    dist_info = setup_distributed(run.device)
     torch.manual_seed(run.seed)
     model = build_model(run.arch, run.width).to(dist_info.device)
     cached, train_data = _training_data(run)
@@ -129,6 +188,8 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
         right = model.preprocess(batch["right"].to(dist_info.device), "right")
         model.train()
         predictions = net(left, right)
+        if not all_finite(predictions):  # WeightedL1Loss would refuse them: the guard says why
+            return {"loss": torch.tensor(float("nan")), "diverged": "the predictions"}
         loss, terms = multiscale_l1_loss(predictions, batch["disp"].to(dist_info.device),
                                          run.recipe.loss_weights)
         out = {"loss": loss}
@@ -146,10 +207,11 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     trainer = Trainer(model, optimizer, step, run.out, run.recipe.iterations,
                       lambda it: learning_rate(run.recipe.solver.lr, it, run.recipe.lr_steps,
                                                run.recipe.lr_gamma),
-                      validate=lambda: _disparity_errors(evaluate(model_predictor(model), val_data)),
+                      validate=lambda: _disparity_errors(evaluate(finite_predictions(model_predictor(model)), val_data)),
                       val_every=run.val_every, best_key="epe", higher_is_better=False,
                       metadata=metadata, dist_info=dist_info, progress=progress,
                       description="pretrain")
+    folder.begin()
     if dist_info.is_main:
         write_resolved_config(run.out, run, argv)
     if run.resume:
@@ -157,4 +219,5 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     return trainer.run(stop_after=stop_after)
 
 
-__all__ = ["PretrainRun", "cpu_preset", "resolve_run", "pretrain", "git_commit"]
+__all__ = ["PretrainRun", "DEFAULT_PRESET", "cpu_preset", "presets", "add_arguments", "resolve_run",
+           "pretrain", "git_commit"]

@@ -26,8 +26,8 @@ from zole.checkpoint import load_checkpoint
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import make_dataset, make_ground_truth
 from zole.evaluation import evaluate, model_predictor
+from zole.report import markdown_table, plot_validation_curve, save_comparison_strip, write_json
 
-from .report import markdown_table, plot_validation_curve, save_comparison_strip, write_json
 from .zole_train import ZoleRun, train_zole
 
 MODE_NAMES = {"zole": "ZOLE", "zole-s": "ZOLE-S", "dispnetc-80": "DispNetC-80", "tonioni": "Tonioni-style"}
@@ -172,7 +172,7 @@ def finish_run(run: ZoleRun, argv, report: bool = True) -> int:
         return 0
     if result.stopped_early:
         print(f"stopped at iteration {result.iteration}: {run.out}/last.pt saved; continue with --resume")
-        return 130
+        return result.exit_code  # 130 after Ctrl-C, 143 after SIGTERM
     if result.best_metric is None:
         print(f"finished {result.iteration} iterations (no validation) -> {run.out}/last.pt")
     else:

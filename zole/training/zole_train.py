@@ -14,9 +14,10 @@ batch:
 Loss = WeightedL1Loss(S, target; 1.2 on synthetic pairs, 1.0 on target pairs, target = the
 ground truth or D) + 1.5 x GraphLaplacianLayer(S on the target pairs). The layer gives the
 mean of s^T L s over the patches while the L1 is a mean over pixels, so read literally
-(``--graph-normalization patch``, the default) the graph term weighs m = patch_size^2 = 400
-times more against the data term than in the paper's eq. (4), where both are sums over the
-same pixels; ``--graph-normalization pixel`` divides it by m and keeps eq. (4)'s balance.
+(``--graph-normalization patch``) the graph term weighs m = patch_size^2 = 400 times more
+against the data term than in the paper's eq. (4), where both are sums over the same pixels;
+``--graph-normalization pixel``, the default (chosen by measurement, see the README), divides
+it by m and keeps eq. (4)'s balance.
 
 S is the full-resolution output: predict_flow1 (half the input size) clamped by NegReLU, resized bilinearly to the
 crop size and negated (``losses.full_resolution``); no multi-scale term remains. Validation
@@ -32,15 +33,17 @@ its left-right check passes (``zole.training.proxy``), no graph term.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from dataclasses import dataclass, field
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
-from zole.cli import dataclass_from_arguments, to_jsonable, write_resolved_config
+from zole.cli import (UserError, add_dataclass_arguments, dataclass_from_arguments, to_jsonable,
+                      write_resolved_config)
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, ZOLE_MODES, ZoleConfig
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
 from zole.data.mixed import fraction_block
@@ -48,7 +51,8 @@ from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
 from zole.evaluation import evaluate, model_predictor
 
-from .engine import Trainer, build_optimizer, setup_distributed
+from .engine import (RESUMABLE, RunFolder, Trainer, all_finite, build_optimizer, finite_predictions,
+                     setup_distributed)
 from .losses import full_resolution
 from .pretrain import git_commit
 from .proxy import ProxyDisparity
@@ -73,11 +77,15 @@ class ZoleRun:
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
-    resume: bool = field(default=False, metadata={"help": "continue from OUT/last.pt"})
+    resume: bool = field(default=False, metadata={"help": "continue the run in OUT from OUT/last.pt; "
+                                                          "only --iterations, --val-every, --threads and --device may "
+                                                          "differ from the run's settings"})
+    overwrite: bool = field(default=False, metadata={"help": "start OUT afresh: delete the run it holds (last.pt, "
+                                                             "best.pt, logs, report) once this one is set up"})
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
     seed: int = field(default=0, metadata={"help": "seed of the data order and crops"})
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
-    preset: str = field(default="paper", metadata={"help": "paper: the published values; cpu: sized for a 2-core machine", "choices": ("paper", "cpu")})
+    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; paper: the published values. Other flags override the preset's values", "choices": ("paper", "cpu")})
 
 
 # 400 x 8000 / 1900: the paper's ratio of synthetic to target training pairs.
@@ -98,37 +106,73 @@ def cpu_preset(run: ZoleRun) -> ZoleRun:
     zole = dataclasses.replace(run.zole, iterations=360, batch_size=4, crop=(256, 256), val_every=60)
     return dataclasses.replace(run, zole=zole, image_size=(320, 320), num_target=400,
                                num_synthetic=CPU_NUM_SYNTHETIC, num_val=24, threads=1,
-                               proxy_max_disparity=32)
+                               proxy_max_disparity=32, preset="cpu")
+
+
+# Without --preset a run is the CPU preset's, whatever other flags are given (`make demo` is
+# tools/train_zole.py with no arguments); --preset paper gives the paper's values.
+DEFAULT_PRESET = "cpu"
+# What tools/train_zole.py's report (zole_report.finish_run) writes into OUT besides the run.
+REPORT_FILES = ("results.md", "results.json", "validation_psnr.png", "comparison.png")
+
+
+def presets() -> Dict[str, ZoleRun]:
+    return {"cpu": cpu_preset(ZoleRun()), "paper": ZoleRun()}
+
+
+def add_arguments(parser) -> None:
+    """The flags of ZoleRun; --help shows the default preset's values and the other's."""
+    runs = presets()
+    default = runs.pop(DEFAULT_PRESET)
+    add_dataclass_arguments(parser, ZoleRun, defaults=default, presets=runs)
 
 
 def resolve_run(args) -> ZoleRun:
-    """Defaults, then the preset, then every flag given on the command line."""
-    base = ZoleRun()
-    if getattr(args, "preset", None) == "cpu":
-        base = dataclasses.replace(cpu_preset(base), preset="cpu")
+    """The preset's values (--preset, default cpu), then every flag given on the command line."""
+    base = presets()[getattr(args, "preset", None) or DEFAULT_PRESET]
     return dataclass_from_arguments(ZoleRun, args, base)
 
 
 def _check(run: ZoleRun) -> None:
     cfg = run.zole
     if cfg.mode not in ZOLE_MODES:
-        raise ValueError(f"--mode must be one of {', '.join(ZOLE_MODES)}, got {cfg.mode!r}")
+        raise UserError(f"--mode must be one of {', '.join(ZOLE_MODES)}, got {cfg.mode!r}")
     if cfg.graph_normalization not in GRAPH_NORMALIZATIONS:
-        raise ValueError(f"--graph-normalization must be one of {', '.join(GRAPH_NORMALIZATIONS)}, "
-                         f"got {cfg.graph_normalization!r}")
-    if cfg.zoom <= 0:
-        raise ValueError(f"--zoom must be > 0, got {cfg.zoom}")
+        raise UserError(f"--graph-normalization must be one of {', '.join(GRAPH_NORMALIZATIONS)}, "
+                        f"got {cfg.graph_normalization!r}")
+    for flag, value, least in (("--iterations", cfg.iterations, 1), ("--batch-size", cfg.batch_size, 1),
+                               ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0)):
+        if value < least:
+            raise UserError(f"{flag} must be >= {least}, got {value}")
+    for flag, value in (("--num-target", run.num_target), ("--num-synthetic", run.num_synthetic),
+                        ("--num-val", run.num_val)):
+        if value is not None and value < 1:
+            raise UserError(f"{flag} must be >= 1, got {value}")
+    if not (math.isfinite(cfg.zoom) and cfg.zoom > 0):
+        raise UserError(f"--zoom must be > 0, got {cfg.zoom}")
+    if not (math.isfinite(cfg.solver.lr) and cfg.solver.lr > 0):
+        raise UserError(f"--lr must be > 0, got {cfg.solver.lr}")
     if cfg.batch_mix not in BATCH_MIXES:
-        raise ValueError(f"--batch-mix must be one of {', '.join(BATCH_MIXES)}, got {cfg.batch_mix!r}")
+        raise UserError(f"--batch-mix must be one of {', '.join(BATCH_MIXES)}, got {cfg.batch_mix!r}")
     if cfg.batch_mix == "fraction":
-        fraction_block(cfg.target_fraction)  # raises unless 0 < F < 1
-    if not cfg.test_scale > 0:
-        raise ValueError(f"--test-scale must be > 0, got {cfg.test_scale}")
+        try:
+            fraction_block(cfg.target_fraction)  # raises unless 0 < F < 1
+        except ValueError as error:  # it names its argument; the user knows the flag
+            raise UserError(f"--{str(error).replace('target_fraction', 'target-fraction', 1)}") from None
+    if not (math.isfinite(cfg.test_scale) and cfg.test_scale > 0):
+        raise UserError(f"--test-scale must be > 0, got {cfg.test_scale}")
     for size in cfg.crop:
-        if size % 64:
-            raise ValueError(f"--crop {cfg.crop[0]} {cfg.crop[1]}: DispNetC needs multiples of 64")
+        if size < 64 or size % 64:
+            raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]}: DispNetC needs positive multiples of 64")
     if any(c > s for c, s in zip(cfg.crop, run.image_size)) and run.target in ("phone",):
-        raise ValueError(f"--crop {cfg.crop} is larger than --image-size {run.image_size}")
+        raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]} is larger than --image-size "
+                        f"{run.image_size[0]} {run.image_size[1]}")
+
+
+def _warn(run: ZoleRun) -> None:
+    if run.zole.zoom < 1:
+        print(f"warning: --zoom {run.zole.zoom} < 1 shrinks the pairs for the pseudo ground truth "
+              f"(eq. 1), the opposite of the paper's zoom-in (1.5)", file=sys.stderr)
 
 
 def _datasets(run: ZoleRun):
@@ -170,15 +214,24 @@ def make_step(run: ZoleRun, model, net, stream: BatchStream, dist_info):
         left, right = batch["left"].to(device), batch["right"].to(device)
         is_target = (~batch["is_synthetic"]).to(device)
         target = batch["disp"].to(device)
+        diverged = None
         if cfg.mode == "tonioni" and "proxy" in batch:
             target[is_target] = batch["proxy"].to(device)[is_target]
         elif cfg.mode != "dispnetc-80" and bool(is_target.any()):
             # Eq. (1) with the current weights, no gradient: the zoomed pseudo ground truth D.
             fine = predict_tensor(model, left[is_target], right[is_target], zoom=cfg.zoom)
+            if not all_finite([fine]):
+                diverged = "the zoomed pseudo ground truth D (eq. 1)"
             target[is_target] = fine
         model.train()
         predictions = net(model.preprocess(left, "left"), model.preprocess(right, "right"))
         pred = full_resolution(predictions[-1], left.shape[-2:])
+        if diverged is None and not all_finite([pred]):
+            diverged = "the prediction S"
+        # Every rank decides here, at the same point of the step, so that the collectives
+        # below (_share) stay matched; WeightedL1Loss and GraphLaplacian would refuse the values.
+        if dist_info.all_sum(0.0 if diverged is None else 1.0):
+            return {"loss": pred.sum() * float("nan"), "diverged": diverged or "a value on another process"}
         weight = torch.where(is_target, torch.full_like(is_target, cfg.target_weight, dtype=pred.dtype),
                              torch.full_like(is_target, cfg.synthetic_weight, dtype=pred.dtype))
         l1 = weighted_l1_loss(pred, target, weight)
@@ -212,11 +265,23 @@ def _photometric(metrics: dict) -> dict:
 
 def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progress: bool = True):
     """Run Algorithm 1; returns (model, RunResult). Writes OUT/{config.json, command.sh,
-    log.jsonl, validation.jsonl, best.pt, last.pt}."""
+    log.jsonl, validation.jsonl, best.pt, last.pt}. The flags and OUT are checked first
+    (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
+    dist_info = setup_distributed(run.device)
+    if run.zole.batch_size % dist_info.world_size:
+        raise UserError(f"--batch-size {run.zole.batch_size} must be a multiple of the "
+                        f"{dist_info.world_size} processes")
+    if dist_info.is_main:
+        _warn(run)
+    with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), RESUMABLE,
+                   outputs=REPORT_FILES, active=dist_info.is_main) as folder:
+        return _train(run, folder, dist_info, argv, stop_after, progress)
+
+
+def _train(run: ZoleRun, folder: RunFolder, dist_info, argv, stop_after, progress):
     if run.threads:
         torch.set_num_threads(run.threads)
-    dist_info = setup_distributed(run.device)
     cfg = run.zole
     model = load_checkpoint(run.checkpoint, map_location=dist_info.device)
     for p in model.parameters():  # load_checkpoint gives an eval model; training needs grads
@@ -240,10 +305,11 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     }
     trainer = Trainer(model, optimizer, make_step(run, model, net, stream, dist_info), run.out,
                       cfg.iterations, lambda it: cfg.solver.lr,
-                      validate=lambda: _photometric(evaluate(model_predictor(model, scale=cfg.test_scale), val)),
+                      validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
                       val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
                       metadata=metadata, dist_info=dist_info, progress=progress,
                       description=cfg.mode)
+    folder.begin()
     if dist_info.is_main:
         write_resolved_config(run.out, run, argv)
     if run.resume:
@@ -259,5 +325,5 @@ def frozen_biases(model) -> None:
             module.bias.requires_grad_(False)
 
 
-__all__ = ["ZoleRun", "cpu_preset", "resolve_run", "train_zole", "make_step",
-           "frozen_biases"]
+__all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
+           "resolve_run", "train_zole", "make_step", "frozen_biases"]

@@ -1,5 +1,5 @@
-"""Compiled CPU loops of GraphLaplacianLayer (numba): the same graphs, loss and L s as the torch
-sweeps of ``graph_laplacian.py`` in a few passes over each vertex pair instead of about twenty.
+"""Backend "numba": compiled CPU loops of GraphLaplacianLayer, the same graphs, loss and L s as the
+torch sweeps (torch_sweeps.py) in a few passes over each vertex pair instead of about twenty.
 
 Per patch, in the work dtype and without fast-math in any loop that computes a d^2, so that every
 d^2 has the bits of the torch path: ((q_left + q_curr) + q_fine) + alpha l^2, q_k = (f_k(i) -
@@ -20,18 +20,21 @@ f_k(j))^2, and the pair that defines eps^2 and every tie at it compare alike:
 
 Steps 2 - 4 run on chunks of patches whose pair slots fit a cache-sized buffer, so memory stays
 bounded for any batch; the patches are split over ``torch.get_num_threads()`` Python threads
-(the loops release the GIL). Without numba, ``available()`` is False and the layer uses its
-torch sweeps, as on every device other than the CPU.
+(the loops release the GIL). Without numba, ``available()`` is False and backend "auto" takes
+the torch sweeps, as on every device other than the CPU.
 """
 from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor
 import functools
 
 import numpy as np
+import torch
+
+from ._common import denormal_free_d2, half_offsets
 
 try:
     import numba
-except ImportError:  # the torch sweeps are used instead
+except ImportError:  # backend "auto" takes the torch sweeps instead
     numba = None
 
 # Candidate pair slots per chunk: the d^2 / w buffer (1 MiB in float32) stays in cache.
@@ -286,7 +289,7 @@ def sweep(tiles, patch_size, pair_offsets, alpha_l2_offsets, min_degree, d2_max,
     """Per-patch loss s^T L s (N float64) and L s (N x m, None unless want_grad).
 
     tiles: 4 x N x m CPU tensor (f_left, f_curr, f_fine, s) in the work dtype; pair_offsets: the
-    layer's one (dy, dx) per vertex pair, sorted by l^2 (its _half_offsets). The limits are
+    layer's one (dy, dx) per vertex pair, sorted by l^2 (_common.half_offsets). The limits are
     split over the threads by patches, the pairs by their candidate slots (balanced work).
     """
     arrays = tiles.detach().contiguous().numpy()
@@ -306,3 +309,12 @@ def sweep(tiles, patch_size, pair_offsets, alpha_l2_offsets, min_degree, d2_max,
     _in_threads(_pairs, [(f, s, limit, before, a, b, tables, loss, laplacian_s, want_grad)
                          for a, b in _split(before, parts)])
     return loss, (laplacian_s if want_grad else None)
+
+
+def sweep_tiles(tiles, patch_size, alpha_l2_table, min_degree, want_grad):
+    """The backend interface (see ``layers.graph_laplacian``): (sum_patches s^T L s as a float64
+    0-dim tensor, L s as N x m or None), over ``torch.get_num_threads()`` threads."""
+    per_patch, laplacian_s = sweep(tiles, patch_size, half_offsets(patch_size), alpha_l2_table, min_degree,
+                                   denormal_free_d2(tiles.dtype), want_grad, torch.get_num_threads())
+    loss = torch.tensor(float(per_patch.sum()), dtype=torch.float64)
+    return loss, (torch.from_numpy(laplacian_s) if want_grad else None)
