@@ -35,7 +35,7 @@ import sys
 from typing import (Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple,
                     get_args, get_origin, get_type_hints)
 
-__all__ = ["UserError", "add_dataclass_arguments", "dataclass_from_arguments", "run_cli",
+__all__ = ["UserError", "add_dataclass_arguments", "add_preset_arguments", "dataclass_from_arguments", "run_cli",
            "write_resolved_config", "to_jsonable", "check_writable_output",
            "refuse_overwriting_inputs", "refuse_colliding_outputs", "same_path", "error_line",
            "missing_extra", "TRAIN_EXTRA_MODULES"]
@@ -111,6 +111,14 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls, defaults=None,
         choices = f.metadata.get("choices")
         parser.add_argument(flag, dest=name, type=typ, nargs=nargs, default=None, choices=choices,
                             metavar=name.upper() if choices is None else None, help=text)
+
+
+def add_preset_arguments(parser: argparse.ArgumentParser, cls, presets: Dict[str, Any],
+                         default: str) -> None:
+    """``add_dataclass_arguments`` for a run with presets: the flags show the ``default``
+    preset's values, and the other presets' where they differ."""
+    others = dict(presets)
+    add_dataclass_arguments(parser, cls, defaults=others.pop(default), presets=others)
 
 
 def dataclass_from_arguments(cls, args: argparse.Namespace, base=None):

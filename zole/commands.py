@@ -10,10 +10,9 @@ names the extra to install.
 from __future__ import annotations
 
 import importlib
-import sys
 from typing import Callable, Dict
 
-from zole.cli import missing_extra, run_cli
+from zole.cli import run_cli
 
 # console script -> module of tools/ (zole.tools.<module> once installed)
 COMMANDS: Dict[str, str] = {
@@ -32,16 +31,13 @@ COMMANDS: Dict[str, str] = {
 
 
 def run_tool(module: str) -> None:
-    """Import ``zole.tools.<module>`` and run its ``main`` through ``run_cli``."""
-    try:
-        tool = importlib.import_module(f"zole.tools.{module}")
-    except ModuleNotFoundError as error:
-        line = missing_extra(error)
-        if line is None:
-            raise
-        print(f"error: {line}", file=sys.stderr)
-        sys.exit(2)
-    run_cli(tool.main)
+    """Import ``zole.tools.<module>`` and run its ``main`` through ``run_cli`` (which turns a
+    missing extra, at the import or later, into one line naming it)."""
+
+    def main(argv):
+        return importlib.import_module(f"zole.tools.{module}").main(argv)
+
+    run_cli(main)
 
 
 def function_name(command: str) -> str:

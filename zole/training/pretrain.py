@@ -18,7 +18,7 @@ from typing import Dict, Optional, Tuple
 
 import torch
 
-from zole.cli import (UserError, add_dataclass_arguments, dataclass_from_arguments, to_jsonable,
+from zole.cli import (UserError, add_preset_arguments, dataclass_from_arguments, to_jsonable,
                       write_resolved_config)
 from zole.config import PretrainConfig
 from zole.data import InMemoryCache, RandomCrop, SyntheticAugment
@@ -86,9 +86,7 @@ def presets() -> Dict[str, PretrainRun]:
 
 def add_arguments(parser) -> None:
     """The flags of PretrainRun; --help shows the default preset's values and the other's."""
-    runs = presets()
-    default = runs.pop(DEFAULT_PRESET)
-    add_dataclass_arguments(parser, PretrainRun, defaults=default, presets=runs)
+    add_preset_arguments(parser, PretrainRun, presets(), DEFAULT_PRESET)
 
 
 def resolve_run(args) -> PretrainRun:

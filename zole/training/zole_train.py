@@ -42,7 +42,7 @@ import torch
 
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
-from zole.cli import (UserError, add_dataclass_arguments, dataclass_from_arguments, to_jsonable,
+from zole.cli import (UserError, add_preset_arguments, dataclass_from_arguments, to_jsonable,
                       write_resolved_config)
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, ZOLE_MODES, ZoleConfig
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
@@ -122,9 +122,7 @@ def presets() -> Dict[str, ZoleRun]:
 
 def add_arguments(parser) -> None:
     """The flags of ZoleRun; --help shows the default preset's values and the other's."""
-    runs = presets()
-    default = runs.pop(DEFAULT_PRESET)
-    add_dataclass_arguments(parser, ZoleRun, defaults=default, presets=runs)
+    add_preset_arguments(parser, ZoleRun, presets(), DEFAULT_PRESET)
 
 
 def resolve_run(args) -> ZoleRun:
