@@ -213,7 +213,7 @@ def _check_contents(contents, path: Path):
     missing = [key for key in required if key not in contents]
     if missing:
         raise CheckpointError(f"{path}: zole checkpoint lacks {missing}")
-    config, state_dict, mean = contents["config"], contents["state_dict"], contents["mean"]
+    config, state_dict = contents["config"], contents["state_dict"]
     if (not isinstance(config, dict) or not isinstance(config.get("arch"), str)
             or isinstance(config.get("width"), bool)
             or not isinstance(config.get("width"), (int, float))):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from typing import Dict, List, Sequence
 
 import numpy as np

@@ -65,9 +65,13 @@ class Distributed:
             dist.barrier()
 
 
-def setup_distributed(device_name: str = "auto") -> Distributed:
-    """One process (no torchrun) or the process group torchrun describes in the environment."""
+def setup_distributed(device_name: str = "auto", batch_size: Optional[int] = None) -> Distributed:
+    """One process (no torchrun) or the process group torchrun describes in the environment;
+    ``batch_size``, if given, must split evenly over the processes (--batch-size is global)."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    if batch_size is not None and batch_size % world_size:
+        raise UserError(f"--batch-size {batch_size} must be a multiple of the {world_size} "
+                        f"processes")
     device = resolve_device(device_name)
     if world_size == 1:
         return Distributed(0, 1, device)

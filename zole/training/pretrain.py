@@ -137,7 +137,9 @@ def _training_data(run: PretrainRun):
 
 
 def _validation(run: PretrainRun):
-    return make_dataset(run.dataset, "test", run.root, run.val_pairs, run.image_size, run.seed)
+    # cached: every validation sees the same pairs, and an embedded pair costs ~0.16 s to render
+    return InMemoryCache(make_dataset(run.dataset, "test", run.root, run.val_pairs,
+                                      run.image_size, run.seed))
 
 
 def _disparity_errors(metrics: dict) -> dict:
@@ -150,10 +152,7 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     log.jsonl, validation.jsonl, last.pt, best.pt}. The flags and OUT are checked first
     (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
-    dist_info = setup_distributed(run.device)
-    if run.recipe.batch_size % dist_info.world_size:
-        raise UserError(f"--batch-size {run.recipe.batch_size} must be a multiple of the "
-                        f"{dist_info.world_size} processes")
+    dist_info = setup_distributed(run.device, run.recipe.batch_size)
     with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), RESUMABLE,
                    active=dist_info.is_main) as folder:
         return _pretrain(run, folder, dist_info, argv, stop_after, progress)

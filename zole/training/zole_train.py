@@ -266,10 +266,7 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     log.jsonl, validation.jsonl, best.pt, last.pt}. The flags and OUT are checked first
     (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
-    dist_info = setup_distributed(run.device)
-    if run.zole.batch_size % dist_info.world_size:
-        raise UserError(f"--batch-size {run.zole.batch_size} must be a multiple of the "
-                        f"{dist_info.world_size} processes")
+    dist_info = setup_distributed(run.device, run.zole.batch_size)
     if dist_info.is_main:
         _warn(run)
     with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), RESUMABLE,
