@@ -47,7 +47,8 @@ from zole.report import write_json
 from zole.scale_diversity import evaluation_data
 from zole.training.engine import Distributed, TrainingDiverged, build_optimizer
 from zole.training.stream import BatchStream
-from zole.training.zole_train import ZoleRun, frozen_biases, make_step
+from zole.models import make_trainable
+from zole.training.zole_train import ZoleRun, make_step
 
 try:
     from tqdm import tqdm
@@ -391,9 +392,7 @@ def self_train(model: torch.nn.Module, dataset, zoom: float, iterations: int = 3
     run = ZoleRun(zole=cfg, seed=seed)
     device = next(model.parameters()).device
     stream = BatchStream(RandomCrop(_Unlabelled(dataset), crop, seed=seed), batch_size, seed)
-    for parameter in model.parameters():  # load_checkpoint gives an eval model
-        parameter.requires_grad_(True)
-    frozen_biases(model)
+    make_trainable(model)  # load_checkpoint gives an eval model without gradients
     optimizer = build_optimizer(model, cfg.solver)
     step = make_step(run, model, model, stream, Distributed(0, 1, device))
     losses = []

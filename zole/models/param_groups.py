@@ -20,7 +20,18 @@ from torch import nn
 
 from .dispnet import LayerSpec
 
-__all__ = ["param_groups"]
+__all__ = ["param_groups", "make_trainable"]
+
+
+def make_trainable(model: nn.Module) -> nn.Module:
+    """``model`` with every blob learning except those of lr_mult 0 (frozen, as a fresh
+    ``build_model`` has them): for a loaded model, which ``load_checkpoint`` gives with no
+    gradients."""
+    for name, _, module in model.caffe_layers():
+        spec: LayerSpec = model.layer_spec(name)
+        for param_name, (lr_mult, _) in (("weight", spec.weight_mult), ("bias", spec.bias_mult)):
+            getattr(module, param_name).requires_grad_(lr_mult != 0)
+    return model
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> List[Dict[str, object]]:

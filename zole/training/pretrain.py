@@ -20,11 +20,13 @@ import torch
 
 from zole.cli import (UserError, add_preset_arguments, dataclass_from_arguments, to_jsonable,
                       write_resolved_config)
+from zole.checkpoint import load_any
 from zole.config import PretrainConfig
 from zole.data import InMemoryCache, RandomCrop, SyntheticAugment
 from zole.data.factory import KINDS, make_dataset
 from zole.evaluation import evaluate, model_predictor
-from zole.models import VIEWS, build_model, compute_channel_mean
+from zole.models import VIEWS, build_model, compute_channel_mean, make_trainable
+from zole.pt_format import model_with_weights
 
 from .engine import (RESUMABLE, RunFolder, Trainer, all_finite, build_optimizer,
                      finite_predictions, learning_rate, setup_distributed)
@@ -39,6 +41,10 @@ class PretrainRun:
     recipe: PretrainConfig = field(default_factory=PretrainConfig)
     arch: str = field(default="DispNetC", metadata={"help": "network", "choices": ("DispNetC", "DispNetS")})
     width: float = field(default=1.0, metadata={"help": "channel width multiplier (1.0: the paper's network)"})
+    init: Optional[str] = field(default=None, metadata={"help": "start from the weights and mean of this checkpoint "
+                                                                "(.pt, .caffemodel, .caffemodel.h5) instead of a "
+                                                                "random initialisation; its network must be --arch "
+                                                                "at --width. A fresh optimizer and schedule"})
     dataset: str = field(default="synthetic", metadata={"help": "training data", "choices": KINDS})
     root: Optional[str] = field(default=None, metadata={"help": "dataset root (real datasets)"})
     num_pairs: Optional[int] = field(default=None, metadata={"help": "training pairs (embedded data: how many to make)"})
@@ -130,6 +136,19 @@ def git_commit() -> str:
         return "unknown"
 
 
+def _initial_model(run: PretrainRun):
+    """``(model, lineage)``: a random --arch/--width DispNet, or the --init checkpoint's weights
+    with its metadata (kept in this run's checkpoints, so that a chain of runs stays a recipe)."""
+    if run.init is None:
+        return build_model(run.arch, run.width), None
+    state_dict, config, metadata = load_any(run.init)
+    if config.get("arch") != run.arch or float(config.get("width", 1.0)) != float(run.width):
+        raise UserError(f"--init {run.init} holds {config.get('arch')} at width "
+                        f"{config.get('width', 1.0)}, not --arch {run.arch} --width {run.width}")
+    model = make_trainable(model_with_weights(config, state_dict, run.init))
+    return model, {"path": str(run.init), "metadata": dict(metadata)}
+
+
 def _training_data(run: PretrainRun):
     base = make_dataset(run.dataset, "train", run.root, run.num_pairs, run.image_size, run.seed)
     cached = InMemoryCache(base)
@@ -162,9 +181,10 @@ def _pretrain(run: PretrainRun, folder: RunFolder, dist_info, argv, stop_after, 
     if run.threads:
         torch.set_num_threads(run.threads)
     torch.manual_seed(run.seed)
-    model = build_model(run.arch, run.width).to(dist_info.device)
+    model, lineage = _initial_model(run)
+    model = model.to(dist_info.device)
     cached, train_data = _training_data(run)
-    if not run.resume:
+    if not run.resume and run.init is None:
         # The per-channel mean of each view's training images (Caffe's img0s_aug and img1s_aug
         # blob 2), one row of model.mean per view.
         count = min(len(cached), 200)
@@ -201,6 +221,8 @@ def _pretrain(run: PretrainRun, folder: RunFolder, dist_info, argv, stop_after, 
         "commit": git_commit(),
         "recipe": to_jsonable(run),
     }
+    if lineage is not None:
+        metadata["initialised_from"] = lineage
     trainer = Trainer(model, optimizer, step, run.out, run.recipe.iterations,
                       lambda it: learning_rate(run.recipe.solver.lr, it, run.recipe.lr_steps,
                                                run.recipe.lr_gamma),

@@ -49,6 +49,7 @@ from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
 from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
+from zole.models import make_trainable
 from zole.evaluation import evaluate, model_predictor
 
 from .engine import (RESUMABLE, RunFolder, Trainer, all_finite, build_optimizer, finite_predictions,
@@ -279,9 +280,7 @@ def _train(run: ZoleRun, folder: RunFolder, dist_info, argv, stop_after, progres
         torch.set_num_threads(run.threads)
     cfg = run.zole
     model = load_checkpoint(run.checkpoint, map_location=dist_info.device)
-    for p in model.parameters():  # load_checkpoint gives an eval model; training needs grads
-        p.requires_grad_(True)
-    frozen_biases(model)
+    make_trainable(model)  # load_checkpoint gives an eval model without gradients
     torch.manual_seed(run.seed)
     train, shuffle, val = _datasets(run)
     stream = BatchStream(train, cfg.batch_size, run.seed, shuffle=shuffle,
@@ -313,12 +312,5 @@ def _train(run: ZoleRun, folder: RunFolder, dist_info, argv, stop_after, progres
     return model, result
 
 
-def frozen_biases(model) -> None:
-    """Deconvolution biases stay frozen at zero (lr_mult 0 in the prototxt)."""
-    for name, kind, module in model.caffe_layers():
-        if kind == "Deconvolution" and module.bias is not None:
-            module.bias.requires_grad_(False)
-
-
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
-           "resolve_run", "train_zole", "make_step", "frozen_biases"]
+           "resolve_run", "train_zole", "make_step"]
