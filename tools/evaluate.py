@@ -33,6 +33,7 @@ from zole.baselines import BASELINES, baseline_predictor, pairwise_predictor
 from zole.checkpoint import load_checkpoint
 from zole.cli import (UserError, add_dataclass_arguments, check_writable_output,
                       dataclass_from_arguments, run_cli, same_path, write_resolved_config)
+from zole.config import ComputeOptions
 from zole.data import write_pfm
 from zole.data.factory import KINDS
 from zole.devices import resolve_device
@@ -46,7 +47,7 @@ METRIC_ORDER = ("psnr", "ssim", "epe", "3px", "d1")
 
 
 @dataclass
-class EvaluateConfig:
+class EvaluateConfig(ComputeOptions):
     """Settings of tools/evaluate.py (each field is a flag)."""
 
     checkpoint: Optional[str] = field(default=None, metadata={"help": "torch model: .pt, .caffemodel, .caffemodel.h5 (default: the shipped zole_dispnetc.pt)"})
@@ -62,8 +63,6 @@ class EvaluateConfig:
     zoom: float = field(default=1.0, metadata={"help": "zoom ratio r of eq. (1)"})
     max_disparity: int = field(default=64, metadata={"help": "--baseline: disparities searched, in pixels of the image it sees (after --resolution/--zoom)"})
     batch_size: int = field(default=4, metadata={"help": "pairs per forward pass (1 for datasets of mixed sizes)"})
-    device: str = field(default="auto", metadata={"help": "--checkpoint: auto, cpu, cuda, cuda:N"})
-    threads: int = field(default=0, metadata={"help": "CPU threads of torch / onnxruntime (0: their default)"})
     output: Optional[str] = field(default=None, metadata={"help": "folder for metrics.json, metrics.md and the resolved config"})
     save_disparity: Optional[str] = field(default=None, metadata={"help": "folder for one PFM disparity per pair"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})

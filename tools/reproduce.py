@@ -6,10 +6,14 @@ Trains DispNetC-80, ZOLE-S, ZOLE and a Tonioni et al.-style adaptation from the 
 model (each in OUT/runs/MODE; a finished run is reused and an interrupted one resumed, so
 rerunning the same command after Ctrl-C continues), evaluates them with StereoSGBM and
 AD-Census, and writes OUT/results.md (tables, the paper's claims checked, figures, timings)
-and OUT/results.json.
+and OUT/results.json. The same tables replace the section between
+<!-- reproduce:PRESET:begin --> and <!-- reproduce:PRESET:end --> of docs/RESULTS.md, the rest
+of it kept, when the run is the preset as it is (--results-doc auto); --results-doc PATH
+writes them into another document (markers appended when absent), --results-doc none nowhere.
 
     python tools/reproduce.py                    # --preset cpu: within an hour on 2 cores
     python tools/reproduce.py --preset paper --device cuda --out runs/reproduce_paper
+    python tools/reproduce.py --iterations 60 --results-doc notes.md   # an experiment
 
 All logic is in ``zole.reproduce``.
 """

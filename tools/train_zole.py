@@ -27,14 +27,14 @@ from zole.cli import run_cli
 
 def main(argv):
     from zole.training.zole_train import add_arguments, resolve_run
-    from zole.training.zole_report import finish_run
+    from zole.training.zole_report import train_and_report
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     parser.add_argument("--no-report", action="store_true", help="skip the before/after evaluation")
     args = parser.parse_args(argv)
     run = resolve_run(args)
-    return finish_run(run, ["tools/train_zole.py"] + list(argv), report=not args.no_report)
+    return train_and_report(run, ["tools/train_zole.py"] + list(argv), report=not args.no_report)
 
 
 if __name__ == "__main__":

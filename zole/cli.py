@@ -35,7 +35,8 @@ import sys
 from typing import (Any, Callable, Dict, Iterable, Iterator, List, Optional, Tuple,
                     get_args, get_origin, get_type_hints)
 
-__all__ = ["UserError", "add_dataclass_arguments", "add_preset_arguments", "dataclass_from_arguments", "run_cli",
+__all__ = ["UserError", "TrainingDiverged", "add_dataclass_arguments", "add_preset_arguments",
+           "dataclass_from_arguments", "with_leaves", "run_cli",
            "write_resolved_config", "to_jsonable", "check_writable_output",
            "refuse_overwriting_inputs", "refuse_colliding_outputs", "same_path", "error_line",
            "missing_extra", "TRAIN_EXTRA_MODULES"]
@@ -44,6 +45,12 @@ _PACKAGE_DIR = os.path.dirname(os.path.realpath(__file__))
 _RAISE = dis.opmap["RAISE_VARARGS"]
 # Top-level modules of setup.py's ``train`` extra: the torch-free runtime lacks them.
 TRAIN_EXTRA_MODULES = ("torch", "onnx", "h5py", "numba", "matplotlib")
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss, a pseudo ground truth or the weights of a training run became NaN or inf; the
+    last good checkpoint is kept (raised by ``zole.training.engine.Trainer``; here, below the
+    torch-free runtime, so that ``run_cli`` can name it without importing torch)."""
 
 
 class UserError(ValueError):
@@ -134,6 +141,28 @@ def dataclass_from_arguments(cls, args: argparse.Namespace, base=None):
         if given is not None:
             changes[f.name] = tuple(given) if isinstance(given, list) else given
     return dataclasses.replace(base, **changes)
+
+
+def with_leaves(instance, values: Dict[str, Any]):
+    """``instance`` (a dataclass) with the leaf fields that ``values`` names set, nested
+    dataclasses included (leaf names are unique across the tree, as the flags derived from
+    them are): how a preset, kept as data, applies."""
+    remaining = dict(values)
+
+    def replaced(node):
+        changes = {}
+        for f in dataclasses.fields(node):
+            current = getattr(node, f.name)
+            if dataclasses.is_dataclass(current):
+                changes[f.name] = replaced(current)
+            elif f.name in remaining:
+                changes[f.name] = remaining.pop(f.name)
+        return dataclasses.replace(node, **changes)
+
+    result = replaced(instance)
+    if remaining:
+        raise ValueError(f"{type(instance).__name__} has no field {', '.join(sorted(remaining))}")
+    return result
 
 
 def to_jsonable(value):
@@ -311,9 +340,7 @@ def run_cli(main: Callable[[List[str]], int], argv: List[str] = None) -> None:
         if not _raised_by_zole(err, main):
             raise
         _fail(err, 2)
-    except RuntimeError as err:
-        if type(err).__name__ != "TrainingDiverged":
-            raise
+    except TrainingDiverged as err:
         _fail(err, 1)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -13,6 +13,17 @@ DISPNET_LOSS_WEIGHTS: Tuple[float, ...] = (0.2, 0.2, 0.2, 0.2, 0.2, 1.0)
 
 
 @dataclass
+class ComputeOptions:
+    """Where a tool computes: the --device and --threads of every tool that runs a network
+    (inherited by the tools' settings dataclasses and by the trainers' ``RunOptions``)."""
+
+    device: str = field(default="auto", metadata={"help": "torch device: auto, cpu, cuda, cuda:N"})
+    threads: int = field(default=0, metadata={"help": "CPU threads of torch (and onnxruntime) (0: their "
+                                                       "default; 1 is fastest on a machine whose cores "
+                                                       "are busy)"})
+
+
+@dataclass
 class AdamConfig:
     """Caffe's Adam solver as in DispNetC's solver.prototxt (momentum = beta1, momentum2 = beta2,
     delta = eps, weight_decay applied as L2 on the blobs whose decay_mult is 1)."""

@@ -35,7 +35,7 @@ import torch
 
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import write_resolved_config
-from zole.config import ZoleConfig
+from zole.config import ComputeOptions, ZoleConfig
 from zole.data import InMemoryCache, RandomCrop, collate_stereo
 from zole.data.factory import EMBEDDED, KINDS
 from zole.data.sample import DOMAIN_TARGET
@@ -509,7 +509,7 @@ def _jsonable(value):
 
 
 @dataclass
-class PremiseConfig:
+class PremiseConfig(ComputeOptions):
     """Settings of ``tools/check_premise.py`` (flags are derived from these fields)."""
 
     checkpoint: Optional[str] = field(default=None, metadata={"help": f"model checkpoint (default: the shipped {DEFAULT_CHECKPOINT.name})"})
@@ -528,8 +528,6 @@ class PremiseConfig:
     drift_batch_size: int = field(default=2, metadata={"help": "crops per self-training iteration"})
     drift_crop: Tuple[int, int] = field(default=(256, 256), metadata={"help": "H W of the self-training crops (multiples of 64)"})
     drift_lr: float = field(default=PAPER_LR, metadata={"help": "self-training learning rate (the paper's)"})
-    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
     output: str = field(default="runs/premise", metadata={"help": "output folder"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
 

@@ -1,16 +1,19 @@
 """Figures and tables of runs and evaluations: the validation curve (the paper's Fig. 5), a
 strip of left image / disparities for a few pairs (before / after, or per zoom as Fig. 3), the
-markdown tables of metrics and their JSON. Below both training and evaluation: neither imports
-the other for these."""
+markdown tables of metrics and their JSON, and the marked section of a markdown document that a
+run rewrites (``replace_section``). Below both training and evaluation: neither imports the
+other for these."""
 from __future__ import annotations
 
 import json
 import math
-from typing import Dict, List, Sequence
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from zole.data import colorize_disparity
+from zole.io import atomic_write, check_parent_folder
 
 
 def _pyplot():
@@ -89,4 +92,51 @@ def write_json(path: str, value) -> None:
         fh.write("\n")
 
 
-__all__ = ["plot_validation_curve", "save_comparison_strip", "markdown_table", "write_json"]
+def section_markers(name: str) -> Tuple[str, str]:
+    """The HTML comments (invisible in rendered markdown) around the section ``name``."""
+    return f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+
+
+def _split_at_section(text: str, name: str, where) -> Optional[Tuple[str, str]]:
+    """(what precedes the begin marker, what follows the end marker) of section ``name`` in
+    ``text``; None when neither marker is there. ValueError for any other count or order."""
+    begin, end = section_markers(name)
+    starts, ends = text.count(begin), text.count(end)
+    if starts == ends == 0:
+        return None
+    if starts != 1 or ends != 1 or text.index(begin) > text.index(end):
+        raise ValueError(f"{where}: needs one {begin} followed by one {end}, "
+                         f"found {starts} and {ends}")
+    return text[:text.index(begin)], text[text.index(end) + len(end):]
+
+
+def check_section(path, name: str) -> None:
+    """What ``replace_section(path, name, ...)`` would refuse, raised now: a missing folder
+    (FileNotFoundError), markers that are not one begin followed by one end (ValueError)."""
+    path = Path(path)
+    check_parent_folder(path)
+    if path.exists():
+        _split_at_section(path.read_text(encoding="utf-8"), name, path)
+
+
+def replace_section(path, name: str, text: str) -> None:
+    """Put ``text`` between the markers of section ``name`` (``section_markers``) in the markdown
+    document ``path``, every character outside them kept. Without markers the section is
+    appended to the end, after a blank line; a missing document is created. The file is
+    replaced atomically (``zole.io.atomic_write``): a failure leaves it as it was."""
+    path = Path(path)
+    check_parent_folder(path)
+    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    begin, end = section_markers(name)
+    block = f"{begin}\n{text.strip()}\n{end}"
+    parts = _split_at_section(old, name, path)
+    if parts is None:
+        new = (old.rstrip("\n") + "\n\n" if old.strip() else "") + block + "\n"
+    else:
+        new = parts[0] + block + parts[1]
+    with atomic_write(path) as temporary:
+        temporary.write_text(new, encoding="utf-8")
+
+
+__all__ = ["check_section", "markdown_table", "plot_validation_curve", "replace_section",
+           "save_comparison_strip", "section_markers", "write_json"]

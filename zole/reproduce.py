@@ -15,7 +15,13 @@
    resolutions, and Fig. 3, its disparity of one pair at r = 1, 1.5, 2;
 4. ``results.md`` with the tables, the paper's claims checked against the numbers, the
    figures (``validation_psnr.png``: Fig. 5; ``comparison.png``; ``scale_diversity.png``) and
-   the time of every stage; ``results.json`` with every number.
+   the time of every stage; ``results.json`` with every number;
+5. the same tables into a results document (``--results-doc``, see ``results_document``): the
+   section between ``<!-- reproduce:PRESET:begin -->`` and ``<!-- reproduce:PRESET:end -->`` is
+   replaced, the rest of the document kept, the markers appended when absent. By default
+   (``auto``) that is this checkout's ``docs/RESULTS.md``, and only for a run of the preset as
+   it is: a run with another model, fewer modes or matchers, other sizes or another seed is an
+   experiment, and writes only where ``--results-doc PATH`` says.
 
 Presets: ``cpu`` is ``tools/train_zole.py --preset cpu`` for every mode (320 x 320 pairs,
 360 iterations, tested fed at 427 x 427: the paper's 1024 / 768) and finishes within an hour
@@ -28,8 +34,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -38,11 +46,13 @@ import torch
 from zole.baselines import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint, read_checkpoint
 from zole.cli import UserError, to_jsonable, write_resolved_config
+from zole.config import ComputeOptions
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import make_dataset
 from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
-from zole.report import markdown_table, plot_validation_curves, save_comparison_strip, write_json
+from zole.report import (check_section, markdown_table, plot_validation_curves, replace_section,
+                         save_comparison_strip, write_json)
 from zole.scale_diversity import (evaluation_data, format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
 from zole.training.zole_train import ZoleRun, cpu_preset, train_zole
@@ -55,10 +65,16 @@ SHORT = {"dispnetc-80": "DispNetC-80", "zole-s": "ZOLE-S", "zole": "ZOLE", "toni
 CLASSICAL = {"sgbm": "StereoSGBM (OpenCV)", "ad-census": "AD-Census"}
 TARGET_COLUMNS = ("psnr", "ssim", "epe", "3px")
 SYNTHETIC_COLUMNS = ("epe", "3px")
+# The document that --results-doc auto writes: the repository's (absent from an installed package).
+RESULTS_DOC = Path(__file__).resolve().parents[1] / "docs" / "RESULTS.md"
+# The settings that make a run the documented one: --results-doc auto writes only when every one
+# of them is the default (out, device, threads and progress do not change what is measured).
+DOCUMENTED_SETTINGS = ("checkpoint", "modes", "classical", "iterations", "num_test", "resolutions",
+                       "seed")
 
 
 @dataclass
-class ReproduceConfig:
+class ReproduceConfig(ComputeOptions):
     """Settings of ``tools/reproduce.py`` (flags are derived from these fields)."""
 
     preset: str = field(default="cpu", metadata={"help": "cpu: within an hour on 2 cores; paper: the paper's sizes (GPU)", "choices": ("cpu", "paper")})
@@ -70,9 +86,10 @@ class ReproduceConfig:
     num_test: Optional[int] = field(default=None, metadata={"help": "test pairs per split (default: the preset's)"})
     resolutions: Tuple[str, ...] = field(default=(), metadata={"help": "Table 3 input resolutions (default: the preset's)"})
     seed: int = field(default=0, metadata={"help": "seed of the data and of every run"})
-    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
+    # ComputeOptions' --threads, where 0 means the preset's value (the cpu preset's is 1)
     threads: int = field(default=0, metadata={"help": "torch CPU threads (0: the preset's)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
+    results_doc: str = field(default="auto", metadata={"help": "markdown document whose section <!-- reproduce:PRESET:begin/end --> gets the tables: auto (this checkout's docs/RESULTS.md, for a run of the preset as it is), none, or a path"})
 
 
 @dataclass
@@ -121,6 +138,42 @@ def preset(config: ReproduceConfig) -> _Preset:
 def _mode_run(base: ZoleRun, mode: str, out: str) -> ZoleRun:
     return dataclasses.replace(base, zole=dataclasses.replace(base.zole, mode=mode),
                                out=os.path.join(out, "runs", mode))
+
+
+def results_document(config: ReproduceConfig) -> Tuple[Optional[Path], str]:
+    """The document ``config.results_doc`` names and, when that is none, why. ``auto`` is
+    ``RESULTS_DOC`` when it exists and every ``DOCUMENTED_SETTINGS`` is the default."""
+    if config.results_doc == "none":
+        return None, "--results-doc none"
+    if config.results_doc != "auto":
+        return Path(config.results_doc), ""
+    defaults = ReproduceConfig()
+    changed = [name for name in DOCUMENTED_SETTINGS if getattr(config, name) != getattr(defaults, name)]
+    if changed:
+        flags = ", ".join("--" + name.replace("_", "-") for name in changed)
+        return None, f"{flags} differ from the preset's (--results-doc PATH writes anyway)"
+    if not RESULTS_DOC.is_file():
+        return None, f"{RESULTS_DOC} does not exist (not a checkout of the repository)"
+    return RESULTS_DOC, ""
+
+
+def section_name(config: ReproduceConfig) -> str:
+    """The marked section of the results document that a run of ``config.preset`` replaces."""
+    return f"reproduce:{config.preset}"
+
+
+def document_section(results_md: str, out: str) -> str:
+    """``results.md`` as a section of a larger document: every heading one level lower (its
+    title becomes a ``##`` section), the figures named by their path in ``out``, and a line
+    saying where it comes from."""
+    figure = re.compile(r"`([\w.-]+\.png)`")
+    lines = [figure.sub(lambda found: f"`{os.path.join(out, found.group(1))}`", line)
+             for line in results_md.splitlines()]
+    lines = ["#" + line if line.startswith("#") else line for line in lines]
+    stamp = time.strftime("%Y-%m-%d", time.gmtime())
+    lines.insert(1, f"\n*Written by `tools/reproduce.py` on {stamp} (UTC); its next run replaces "
+                    f"this section.*")
+    return "\n".join(lines)
 
 
 class Interrupted(Exception):
@@ -243,6 +296,12 @@ def reproduce(config: ReproduceConfig, argv: Optional[Sequence[str]] = None) -> 
     """Run everything and write ``config.out``; returns the numbers of ``results.json``."""
     chosen = preset(config)
     base = chosen.run
+    document, skipped = results_document(config)
+    if document is not None:  # refuse a document it cannot write now, not after the runs
+        try:
+            check_section(document, section_name(config))
+        except (OSError, ValueError) as error:
+            raise UserError(f"--results-doc: {error}") from None
     if base.threads:
         torch.set_num_threads(base.threads)
     os.makedirs(config.out, exist_ok=True)
@@ -322,6 +381,11 @@ def reproduce(config: ReproduceConfig, argv: Optional[Sequence[str]] = None) -> 
     with open(os.path.join(config.out, "results.md"), "w") as handle:
         handle.write(text)
     print(text)
+    if document is not None:
+        replace_section(document, section_name(config), document_section(text, config.out))
+        print(f"tables written into {document} (section {section_name(config)})")
+    else:
+        print(f"no results document written: {skipped}")
     return results
 
 
@@ -390,4 +454,5 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
     return "\n".join(parts) + "\n"
 
 
-__all__ = ["ADAPTATIONS", "CLASSICAL", "Interrupted", "ReproduceConfig", "preset", "reproduce", "train_mode"]
+__all__ = ["ADAPTATIONS", "CLASSICAL", "Interrupted", "ReproduceConfig", "document_section", "preset",
+           "reproduce", "results_document", "section_name", "train_mode"]

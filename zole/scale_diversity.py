@@ -28,6 +28,7 @@ import torch
 
 from zole.checkpoint import load_checkpoint
 from zole.cli import write_resolved_config
+from zole.config import ComputeOptions
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import KINDS, make_dataset, make_ground_truth
 from zole.devices import resolve_device
@@ -168,7 +169,7 @@ def jsonable_metrics(result: Dict[str, float]) -> Dict[str, Optional[float]]:
 
 
 @dataclass
-class ScaleDiversityConfig:
+class ScaleDiversityConfig(ComputeOptions):
     """Settings of ``tools/scale_diversity.py`` (flags are derived from these fields)."""
 
     checkpoint: Optional[str] = field(default=None, metadata={"help": "model checkpoint (.pt, .caffemodel, .caffemodel.h5, .onnx weights; default: the shipped zole_dispnetc.pt)"})
@@ -183,8 +184,6 @@ class ScaleDiversityConfig:
     pair_index: int = field(default=0, metadata={"help": "pair of the disparity strip"})
     strip_zooms: Tuple[float, ...] = field(default=STRIP_ZOOMS, metadata={"help": "zoom ratios of the strip (the paper's Fig. 3)"})
     batch_size: int = field(default=4, metadata={"help": "pairs per forward pass"})
-    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
     output: str = field(default="runs/scale_diversity", metadata={"help": "output folder"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 

@@ -170,7 +170,9 @@ class GraphLaplacianLayer(nn.Module):
     """Caffe-style layer: bottoms (pred, left, curr, fine) -> top loss; parameters as in the paper.
 
     patch_size 20, alpha 0.2, w_left 0.3, w_curr 1.0, w_fine 0.8, min_degree 4 are the paper's
-    values (REFERENCE.md, ZOLE table). The paper's loss weight 1.5 is applied by the caller.
+    values (Pang et al., CVPR 2018: patch size and w_* in Sec. 5.1, alpha in Eq. (2), min_degree
+    from Sec. 4.1's "at least 4 edges"). The loss weight 1.5 (Sec. 5.1, the third term of
+    Eq. (5)) is applied by the caller.
     ``backend`` is not a Caffe parameter: it picks the implementation (BACKENDS).
     """
 

@@ -2,7 +2,8 @@
 
 Independent oracles: literal bytes assembled by hand from the protobuf encoding rules, and the
 ``google.protobuf`` runtime (installed with onnx) driven by a caffe.proto subset built here
-from the field numbers of REFERENCE.md - our code needs neither.
+from the field numbers of the Caffe release's ``src/caffe/proto/caffe.proto`` (Mayer et al.,
+CVPR 2016) - our code needs neither.
 """
 import json
 

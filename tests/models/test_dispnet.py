@@ -13,7 +13,8 @@ from zole.models import (PREDICTIONS, DispNetC, DispNetS, build_model, compute_c
 
 SMALL = 0.125
 
-# REFERENCE.md, written out by hand (not from the model's table): kernel/stride/pad and channels.
+# The Caffe release's DispNetCorr1D deploy.tpl.prototxt (Mayer et al., CVPR 2016), written out by
+# hand (not from the model's table): kernel/stride/pad and channels.
 ENCODER = {  # name: (kernel, stride, pad, out)
     "conv1": (7, 2, 3, 64), "conv2": (5, 2, 2, 128), "conv_redir": (1, 1, 0, 64),
     "conv3": (5, 2, 2, 256), "conv3_1": (3, 1, 1, 256), "conv4": (3, 2, 1, 512),
@@ -27,7 +28,8 @@ PREDICT = ("Convolution1", "Convolution3", "Convolution5", "Convolution7", "Conv
            "Convolution11")
 UPSAMPLE = ("upsample_flow6to5", "upsample_flow5to4", "upsample_flow4to3", "upsample_flow3to2",
             "upsample_flow2to1")
-# Input channels of the concatenations (REFERENCE.md's decoder table and [corr, conv_redir]).
+# Input channels of the concatenations (the release prototxt's decoder Concat layers and
+# [corr, conv_redir]).
 IN_CHANNELS_C = {"conv1": 3, "conv3": 145, "Convolution2": 1025, "Convolution4": 769,
                  "Convolution6": 385, "Convolution8": 193, "Convolution10": 97}
 IN_CHANNELS_S = {"conv1": 6, "conv3": 128, "Convolution2": 1025, "Convolution4": 769,
@@ -167,7 +169,7 @@ def _deconv(model, name, x, relu):
 
 
 def reference_forward(model, img0, img1):
-    """DispNetC / DispNetS written straight from REFERENCE.md, with the slow correlation."""
+    """DispNetC / DispNetS written straight from the release's deploy prototxt, slow correlation."""
     if model.arch == "DispNetC":
         conv1a = _conv(model, "conv1", img0, 2, 3, True)
         conv1b = _conv(model, "conv1", img1, 2, 3, True)

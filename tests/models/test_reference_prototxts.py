@@ -2,7 +2,8 @@
 
 Every Caffe layer of the reference nets is compared with ``LAYER_TABLE`` (name, type, kernel,
 stride, pad, num_output, bottoms through Concat layers, tops, ReLUs, param blocks, fillers);
-test_dispnet.py checks the table's modules against REFERENCE.md. The training values (loss
+test_dispnet.py checks the table's modules against the release's layer parameters written out
+by hand. The training values (loss
 weights, zoom, graph parameters, solver) are compared with the config dataclasses.
 """
 import dataclasses

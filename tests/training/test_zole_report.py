@@ -6,7 +6,7 @@ import pytest
 
 from zole.cli import add_dataclass_arguments
 from zole.training import zole_report
-from zole.training.zole_report import (SGBM, START, adaptation_report, best_iteration, finish_run,
+from zole.training.zole_report import (SGBM, START, adaptation_report, best_iteration, train_and_report,
                                        row_labels, with_changes)
 from zole.training.zole_train import ZoleRun, resolve_run
 
@@ -67,7 +67,7 @@ def test_report_says_when_best_is_the_start():
     assert row_labels("zole-s")["best"] == "ZOLE-S best.pt"
 
 
-def test_finish_run_writes_the_table_of_this_run(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+def test_train_and_report_writes_the_table_of_this_run(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
     parser = argparse.ArgumentParser()
     add_dataclass_arguments(parser, ZoleRun)
     run = resolve_run(parser.parse_args(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2")))
@@ -80,7 +80,7 @@ def test_finish_run_writes_the_table_of_this_run(tiny_checkpoint, tiny_args, tmp
         return metrics
 
     monkeypatch.setattr(zole_report, "evaluate", recording)
-    assert finish_run(run, ["test"]) == 0
+    assert train_and_report(run, ["test"]) == 0
     text = (tmp_path / "results.md").read_text()
     summary = json.loads((tmp_path / "results.json").read_text())
     assert len(evaluated) == 7  # 4 rows on the target split, 3 on the source split

@@ -1,6 +1,7 @@
 """Binary ``.caffemodel`` files: a serialised ``NetParameter``, read and written without Caffe.
 
-Field numbers (``src/caffe/proto/caffe.proto`` of Caffe, see ``shared/REFERENCE.md``)::
+Field numbers (``src/caffe/proto/caffe.proto`` of the DispNet/FlowNet Caffe release, Mayer et al.,
+CVPR 2016)::
 
     NetParameter      name = 1, layers = 2 (legacy V1LayerParameter), layer = 100 (LayerParameter)
     LayerParameter    name = 1, type = 2 (string), bottom = 3, top = 4, blobs = 7

@@ -1,6 +1,6 @@
 """FlyingThings3D reader (with the paper's FlyingThings3D-80 preparation) and writer.
 
-Layout (Mayer et al. 2016; REFERENCE.md)::
+Layout (the FlyingThings3D release of Mayer et al., CVPR 2016; disparities in PFM)::
 
     ROOT/frames_cleanpass/TRAIN/A/0000/left/0006.png     (and right/0006.png)
     ROOT/frames_finalpass/...                              (same names, rendered with blur)
@@ -9,8 +9,9 @@ Layout (Mayer et al. 2016; REFERENCE.md)::
 splits TRAIN / TEST, subsets A, B, C, sequences of 10 frames numbered 0006..0015, 960 x 540.
 The disparity PFMs of the release hold POSITIVE values for the left view (x_right = x_left - d),
 the convention of zole, so they are used as stored (the released DispNetC negates them
-internally during training, see REFERENCE.md). Every pixel has a disparity; only the left
-view's disparity is read.
+internally: it trains on negated disparity and predicts negative values, see the NegReLU and
+``disp_gt_neg`` layers of prototxt_ref/DispNetC_train.prototxt). Every pixel has a disparity;
+only the left view's disparity is read.
 
 FlyingThings3D-80 (paper Sec. 5.1), ``prepare_80=True``: pairs resized by 0.8 (960 x 540 ->
 768 x 432; area averaging for images, nearest neighbour for disparity), disparity values x0.8,

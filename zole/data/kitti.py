@@ -1,6 +1,6 @@
 """KITTI readers: stereo 2015 (sparse ground truth) and 3D object 2017 (images only).
 
-Layouts (REFERENCE.md)::
+Layouts (the KITTI stereo 2015 devkit's readme; disparity PNGs as its ``disp_read``)::
 
     ROOT/training/image_2/000000_10.png   left   (KITTI 2015: frames _10 carry ground truth)
     ROOT/training/image_3/000000_10.png   right

@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 
 from zole.checkpoint import atomic_write, read_checkpoint, save_checkpoint
-from zole.cli import UserError, check_writable_output
+from zole.cli import TrainingDiverged, UserError, check_writable_output
 from zole.config import AdamConfig
 from zole.devices import resolve_device
 from zole.models import param_groups
@@ -36,11 +36,6 @@ try:
     from tqdm import tqdm
 except ImportError:  # pragma: no cover - tqdm is in requirements.txt
     tqdm = None
-
-
-class TrainingDiverged(RuntimeError):
-    """A loss, a pseudo ground truth or the weights became NaN or inf; the last good
-    checkpoint is kept."""
 
 
 @dataclass

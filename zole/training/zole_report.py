@@ -1,6 +1,6 @@
 """After Algorithm 1: the before/after tables, the validation curve and the disparity strip.
 
-``finish_run`` trains, then evaluates on the test splits, every number from this run:
+``train_and_report`` trains, then evaluates on the test splits, every number from this run:
 
 - target test split (``--val``'s test pairs): the shipped (or ``--checkpoint``) model the run
   started from, ``best.pt`` (the best validation PSNR; it may be the start itself), ``last.pt``
@@ -166,7 +166,7 @@ def best_iteration(history: Sequence[dict]) -> Optional[int]:
     return improved[-1] if improved else None
 
 
-def finish_run(run: ZoleRun, argv, report: bool = True) -> int:
+def train_and_report(run: ZoleRun, argv, report: bool = True) -> int:
     model, result = train_zole(run, argv=argv)
     if int(os.environ.get("RANK", "0")) != 0:  # rank 0 validates, writes and reports
         return 0
@@ -217,5 +217,5 @@ def finish_run(run: ZoleRun, argv, report: bool = True) -> int:
     return 0
 
 
-__all__ = ["finish_run", "test_sets", "adaptation_report", "with_changes", "relative_change",
+__all__ = ["train_and_report", "test_sets", "adaptation_report", "with_changes", "relative_change",
            "row_labels", "best_iteration", "SOURCE_TOLERANCE"]

@@ -42,8 +42,7 @@ import torch
 
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
-from zole.cli import (UserError, add_preset_arguments, dataclass_from_arguments, to_jsonable,
-                      write_resolved_config)
+from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, ZOLE_MODES, ZoleConfig
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
 from zole.data.mixed import fraction_block
@@ -52,16 +51,16 @@ from zole.inference import predict_tensor
 from zole.models import make_trainable
 from zole.evaluation import evaluate, model_predictor
 
-from .engine import (RESUMABLE, RunFolder, Trainer, all_finite, build_optimizer, finite_predictions,
-                     setup_distributed)
+from .engine import all_finite, build_optimizer, finite_predictions
+from .launch import RunOptions, RunParts, launch
 from .losses import full_resolution
-from .pretrain import git_commit
+from .presets import DEFAULT_PRESET, ZOLE_PRESETS
 from .proxy import ProxyDisparity
 from .stream import BatchStream
 
 
 @dataclass
-class ZoleRun:
+class ZoleRun(RunOptions):
     """A run of Algorithm 1: the paper's hyper-parameters plus data and bookkeeping."""
 
     zole: ZoleConfig = field(default_factory=ZoleConfig)
@@ -78,47 +77,20 @@ class ZoleRun:
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
-    resume: bool = field(default=False, metadata={"help": "continue the run in OUT from OUT/last.pt; "
-                                                          "only --iterations, --val-every, --threads and --device may "
-                                                          "differ from the run's settings"})
-    overwrite: bool = field(default=False, metadata={"help": "start OUT afresh: delete the run it holds (last.pt, "
-                                                             "best.pt, logs, report) once this one is set up"})
-    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda, cuda:N"})
-    seed: int = field(default=0, metadata={"help": "seed of the data order and crops"})
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
-    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; paper: the published values. Other flags override the preset's values", "choices": ("paper", "cpu")})
-
-
-# 400 x 8000 / 1900: the paper's ratio of synthetic to target training pairs.
-CPU_NUM_SYNTHETIC = 1684
+    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
 
 
 def cpu_preset(run: ZoleRun) -> ZoleRun:
-    """Algorithm 1 sized for a 2-core machine and the shipped width-0.25 model. Where it
-    differs from the paper (in brackets): 320 x 320 embedded pairs (768 x 768), 256 x 256 crops
-    (640 x 640), batch 4 (6), 360 iterations (10^4) validated every 60 (500) on 24 pairs (320),
-    24 test pairs per split (320 phone, 1619 synthetic), 400 target and 1684 synthetic training
-    pairs (1900 and 8000: the same proportion, so --batch-mix list also gives 0.19), validation
-    and test pairs fed at 427 x 427 = 4/3 x 320, which the deploy net adapts to 448 x 448
-    (1024 x 1024, already a multiple of 64). As published: the batch mix (0.19 target), lr,
-    zoom, loss weights, graph. AD-Census searches 32 pixels (the embedded phone pairs'
-    disparities stay below 24 here). Of the synthetic pool a run of 360 x 4 slots draws about
-    1160 pairs, each rendered once (~0.16 s) and cached (~1 MB each)."""
-    zole = dataclasses.replace(run.zole, iterations=360, batch_size=4, crop=(256, 256), val_every=60)
-    return dataclasses.replace(run, zole=zole, image_size=(320, 320), num_target=400,
-                               num_synthetic=CPU_NUM_SYNTHETIC, num_val=24, threads=1,
-                               proxy_max_disparity=32, preset="cpu")
+    """``run`` with the cpu preset's values (``zole.training.presets.ZOLE_PRESETS``)."""
+    return with_leaves(run, ZOLE_PRESETS["cpu"])
 
 
-# Without --preset a run is the CPU preset's, whatever other flags are given (`make demo` is
-# tools/train_zole.py with no arguments); --preset paper gives the paper's values.
-DEFAULT_PRESET = "cpu"
-# What tools/train_zole.py's report (zole_report.finish_run) writes into OUT besides the run.
+# What tools/train_zole.py's report (zole_report.train_and_report) writes into OUT besides the run.
 REPORT_FILES = ("results.md", "results.json", "validation_psnr.png", "comparison.png")
 
 
 def presets() -> Dict[str, ZoleRun]:
-    return {"cpu": cpu_preset(ZoleRun()), "paper": ZoleRun()}
+    return {name: with_leaves(ZoleRun(), values) for name, values in ZOLE_PRESETS.items()}
 
 
 def add_arguments(parser) -> None:
@@ -202,8 +174,10 @@ def _share(dist_info, local: float) -> float:
     return 0.0 if total == 0 else local * dist_info.world_size / total
 
 
-def make_step(run: ZoleRun, model, net, stream: BatchStream, dist_info):
-    """The loss of one iteration of Algorithm 1 (one function for all three modes)."""
+def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info):
+    """The loss of one iteration of Algorithm 1 (one function for every mode). ``ddp_model``:
+    the module the training forward goes through, ``model`` or its DistributedDataParallel
+    wrapper; the pseudo ground truth and the preprocessing use ``model`` itself."""
     cfg = run.zole
     graph = dataclasses.asdict(cfg.graph)
     device = dist_info.device
@@ -223,7 +197,7 @@ def make_step(run: ZoleRun, model, net, stream: BatchStream, dist_info):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
             target[is_target] = fine
         model.train()
-        predictions = net(model.preprocess(left, "left"), model.preprocess(right, "right"))
+        predictions = ddp_model(model.preprocess(left, "left"), model.preprocess(right, "right"))
         pred = full_resolution(predictions[-1], left.shape[-2:])
         if diverged is None and not all_finite([pred]):
             diverged = "the prediction S"
@@ -267,49 +241,30 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     log.jsonl, validation.jsonl, best.pt, last.pt}. The flags and OUT are checked first
     (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
-    dist_info = setup_distributed(run.device, run.zole.batch_size)
+    return launch(run, run.zole.batch_size, lambda dist_info: _parts(run, dist_info), argv=argv,
+                  outputs=REPORT_FILES, stop_after=stop_after, progress=progress)
+
+
+def _parts(run: ZoleRun, dist_info) -> RunParts:
+    cfg = run.zole
     if dist_info.is_main:
         _warn(run)
-    with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), RESUMABLE,
-                   outputs=REPORT_FILES, active=dist_info.is_main) as folder:
-        return _train(run, folder, dist_info, argv, stop_after, progress)
-
-
-def _train(run: ZoleRun, folder: RunFolder, dist_info, argv, stop_after, progress):
-    if run.threads:
-        torch.set_num_threads(run.threads)
-    cfg = run.zole
-    model = load_checkpoint(run.checkpoint, map_location=dist_info.device)
-    make_trainable(model)  # load_checkpoint gives an eval model without gradients
-    torch.manual_seed(run.seed)
+    model = make_trainable(load_checkpoint(run.checkpoint, map_location=dist_info.device))
     train, shuffle, val = _datasets(run)
     stream = BatchStream(train, cfg.batch_size, run.seed, shuffle=shuffle,
                          rank=dist_info.rank, world_size=dist_info.world_size)
     optimizer = build_optimizer(model, cfg.solver)
-    net = model
-    if dist_info.world_size > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dist_info.device.index] if dist_info.device.type == "cuda" else None)
+    mode = "Tonioni et al. 2017-style baseline" if cfg.mode == "tonioni" else "Zoom and Learn, Algorithm 1"
     metadata = {
         "source": f"{run.checkpoint or DEFAULT_CHECKPOINT.name} adapted to {run.target}"
                   f"{' ' + run.target_root if run.target_root else ''}",
-        "training": f"{cfg.mode} ({'Tonioni et al. 2017-style baseline' if cfg.mode == 'tonioni' else 'Zoom and Learn, Algorithm 1'}), tools/train_zole.py",
-        "command": " ".join(["python"] + list(sys.argv if argv is None else argv)),
-        "seed": run.seed, "commit": git_commit(), "recipe": to_jsonable(run),
+        "training": f"{cfg.mode} ({mode}), tools/train_zole.py",
     }
-    trainer = Trainer(model, optimizer, make_step(run, model, net, stream, dist_info), run.out,
-                      cfg.iterations, lambda it: cfg.solver.lr,
-                      validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
-                      val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
-                      metadata=metadata, dist_info=dist_info, progress=progress,
-                      description=cfg.mode)
-    folder.begin()
-    if dist_info.is_main:
-        write_resolved_config(run.out, run, argv)
-    if run.resume:
-        trainer.resume()
-    result = trainer.run(stop_after=stop_after)
-    return model, result
+    return RunParts(model, optimizer, lambda ddp_model: make_step(run, model, ddp_model, stream, dist_info),
+                    cfg.iterations, lambda it: cfg.solver.lr,
+                    validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
+                    val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
+                    metadata=metadata, description=cfg.mode)
 
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",

@@ -16,7 +16,7 @@ from zole.models import build_model
 from zole.scale_diversity import DEFAULT_ZOOMS, Scale, parse_resolution, scales_of
 from zole.zoom import rescaled
 
-SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "scale_diversity.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "scale_diversity.py"
 
 
 @pytest.mark.parametrize("text, expected", [("1280x384", (384, 1280)), ("1024X1024", (1024, 1024)),

@@ -1,10 +1,12 @@
-"""tools/reproduce.py end to end on tiny data: every model in Table 1, Table 3, figures, reuse."""
+"""tools/reproduce.py end to end on tiny data: every model in Table 1, Table 3, figures, reuse,
+the section of the results document."""
 import dataclasses
 import json
 import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -12,7 +14,7 @@ from zole import reproduce as rep
 from zole.cli import UserError
 from zole.training.zole_train import ZoleRun
 
-ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _tiny_preset(run: ZoleRun) -> ZoleRun:
@@ -105,3 +107,39 @@ def test_presets_have_the_papers_sizes_and_flags_override_them():
     cpu = rep.preset(rep.ReproduceConfig(iterations=30, num_test=5, resolutions=("64",)))
     assert (cpu.run.zole.iterations, cpu.run.zole.val_every, cpu.num_test, cpu.resolutions) == (30, 30, 5, ("64",))
     assert cpu.run.image_size == (320, 320) and cpu.test_resolution == (427, 427)
+
+
+def test_tables_replace_their_section_of_the_results_document(tiny, tmp_path):
+    doc = tmp_path / "RESULTS.md"
+    kept = "# Results\n\nby hand\n\n<!-- reproduce:paper:begin -->\npaper\n<!-- reproduce:paper:end -->\n"
+    doc.write_text(kept + "\n<!-- reproduce:cpu:begin -->\nold\n<!-- reproduce:cpu:end -->\n\nend\n")
+    config = dataclasses.replace(tiny, modes=("zole-s",), classical=("sgbm",), results_doc=str(doc))
+    for _ in range(2):  # the second run (its training reused) replaces the first one's tables
+        rep.reproduce(config, ["test"])
+        text = doc.read_text()
+        assert text.startswith(kept + "\n<!-- reproduce:cpu:begin -->\n## Zoom and Learn reproduced")
+        assert text.endswith("<!-- reproduce:cpu:end -->\n\nend\n") and "old" not in text
+        assert text.count("<!-- reproduce:cpu:begin -->") == 1 and "\n### Table 1" in text
+        assert f"| {rep.ADAPTATIONS['zole-s']} |" in text
+        assert f"`{os.path.join(tiny.out, 'comparison.png')}`" in text
+
+
+def test_results_document_is_the_repositorys_only_for_the_preset_as_it_is(tmp_path):
+    assert rep.results_document(rep.ReproduceConfig()) == (rep.RESULTS_DOC, "")
+    assert rep.results_document(rep.ReproduceConfig(preset="paper", device="cuda", out="x"))[0] == rep.RESULTS_DOC
+    document, why = rep.results_document(rep.ReproduceConfig(iterations=30, seed=1))
+    assert document is None and why.startswith("--iterations, --seed differ")
+    assert rep.results_document(rep.ReproduceConfig(results_doc="none"))[0] is None
+    chosen = str(tmp_path / "notes.md")
+    assert rep.results_document(rep.ReproduceConfig(iterations=30, results_doc=chosen))[0] == Path(chosen)
+    assert "<!-- reproduce:cpu:begin -->" in rep.RESULTS_DOC.read_text()
+
+
+def test_a_broken_results_document_is_refused_before_any_training(tiny, tmp_path, monkeypatch):
+    doc = tmp_path / "RESULTS.md"
+    doc.write_text("<!-- reproduce:cpu:begin -->\n")
+    monkeypatch.setattr(rep, "train_zole", lambda *a, **k: pytest.fail("trained before the check"))
+    with pytest.raises(UserError, match="--results-doc: .*reproduce:cpu:end"):
+        rep.reproduce(dataclasses.replace(tiny, results_doc=str(doc)), ["test"])
+    with pytest.raises(UserError, match="does not exist"):
+        rep.reproduce(dataclasses.replace(tiny, results_doc=str(tmp_path / "no" / "R.md")), ["test"])

@@ -14,7 +14,7 @@ from zole.data.sample import DOMAIN_SYNTHETIC, make_sample
 from zole.models import build_model
 from zole.premise import bin_edges, binned_ratio, drift_test, self_train, zoom_premise
 
-SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "check_premise.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "check_premise.py"
 
 
 def _coded_pairs(count=3, height=16, width=24, seed=0):

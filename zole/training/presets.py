@@ -1,0 +1,48 @@
+"""The trainers' presets, as data, in one place.
+
+A preset is ``{leaf field name: value}`` applied over a run dataclass's defaults, which are the
+paper's values (``zole.cli.with_leaves``); ``paper`` is therefore empty. Without ``--preset``
+a tool runs the ``cpu`` preset, whatever other flags are given (``make demo`` is
+``tools/train_zole.py`` with no arguments); flags override a preset's values.
+"""
+from __future__ import annotations
+
+DEFAULT_PRESET = "cpu"
+
+# 400 x 8000 / 1900: the paper's ratio of synthetic to target training pairs.
+CPU_NUM_SYNTHETIC = 1684
+
+PRETRAIN_PRESETS = {
+    # Mayer et al.'s published recipe (the dataclasses' defaults): 1.2M iterations at 1e-4.
+    "paper": {},
+    # The recipe of the shipped checkpoint's first run, sized to end well inside a 3-hour
+    # session on one core of a 2-core machine: DispNetC width 0.25 on 256 x 256 crops of 4000
+    # embedded 320 x 320 source pairs (the FlyingThings3D-like domain, disparities up to
+    # 80 px), 16k iterations of batch 4 (about 0.25 s each at 1 thread), lr 4e-4 (measured: a
+    # lower loss than Caffe's 1e-4 after 300 iterations, 26.2 against 27.5), halved at 8k,
+    # 11k, 13.5k and 15k.
+    "cpu": {"preset": "cpu", "width": 0.25, "num_pairs": 4000, "val_every": 1000,
+            "batch_size": 4, "crop": (256, 256), "iterations": 16_000,
+            "lr_steps": (8_000, 11_000, 13_500, 15_000), "lr": 4e-4},
+}
+
+ZOLE_PRESETS = {
+    # The paper's values (the dataclasses' defaults).
+    "paper": {},
+    # Algorithm 1 sized for a 2-core machine and the shipped width-0.25 model. Where it differs
+    # from the paper (in brackets): 320 x 320 embedded pairs (768 x 768), 256 x 256 crops
+    # (640 x 640), batch 4 (6), 360 iterations (10^4) validated every 60 (500) on 24 pairs
+    # (320), 24 test pairs per split (320 phone, 1619 synthetic), 400 target and 1684
+    # synthetic training pairs (1900 and 8000: the same proportion, so --batch-mix list also
+    # gives 0.19), validation and test pairs fed at 427 x 427 = 4/3 x 320, which the deploy
+    # net adapts to 448 x 448 (1024 x 1024, already a multiple of 64). As published: the batch
+    # mix (0.19 target), lr, zoom, loss weights, graph. AD-Census searches 32 pixels (the
+    # embedded phone pairs' disparities stay below 24 here). Of the synthetic pool a run of
+    # 360 x 4 slots draws about 1160 pairs, each rendered once (~0.16 s) and cached (~1 MB).
+    "cpu": {"preset": "cpu", "iterations": 360, "batch_size": 4, "crop": (256, 256),
+            "val_every": 60, "image_size": (320, 320), "num_target": 400,
+            "num_synthetic": CPU_NUM_SYNTHETIC, "num_val": 24, "threads": 1,
+            "proxy_max_disparity": 32},
+}
+
+__all__ = ["DEFAULT_PRESET", "CPU_NUM_SYNTHETIC", "PRETRAIN_PRESETS", "ZOLE_PRESETS"]
