@@ -4,6 +4,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import re
 import signal
@@ -195,6 +196,11 @@ def test_modes_train_and_write_outputs(tiny_checkpoint, tiny_args, tmp_path, mod
         assert all(r["target_pairs"] == 0 for r in rows)
     else:
         assert sum(r["target_pairs"] for r in rows) > 0
+        # the drift monitor: mean S and mean target on the target pairs, where a batch has some
+        monitored = [r for r in rows if r["target_pairs"] > 0 and "target_mean_d" in r]
+        assert monitored and all(math.isfinite(r["target_mean_s"]) and math.isfinite(r["target_mean_d"])
+                                 for r in monitored)
+    assert all("target_mean_s" not in r for r in rows if r["target_pairs"] == 0)
     before, after = _weights(tiny_checkpoint), _weights(tmp_path / "last.pt")
     assert not torch.equal(before["conv1.weight"], after["conv1.weight"])  # it learned something
     assert torch.equal(after["deconv5.bias"], torch.zeros_like(after["deconv5.bias"]))  # lr_mult 0

@@ -224,6 +224,14 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info):
                 lap = pred.sum() * 0.0
             out["graph"] = lap.detach()
             loss = loss + cfg.graph_weight * lap * _share(dist_info, float(n_target))
+        if n_target and cfg.mode != "dispnetc-80":
+            # The drift monitor (cf. tools/check_premise.py's drift test): the mean disparity of
+            # S and of its target (D, or the proxy) on this batch's target pairs, in pixels.
+            goal = target[is_target]
+            goal = goal[torch.isfinite(goal)]
+            if goal.numel():
+                out["target_mean_s"] = pred[is_target].detach().mean()
+                out["target_mean_d"] = goal.mean()
         out["loss"] = loss
         out["target_pairs"] = torch.tensor(float(n_target))
         return out
