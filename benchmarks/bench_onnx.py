@@ -1,22 +1,34 @@
-"""onnxruntime (float32, CPU) against PyTorch eager for the DispNetC deploy pipeline (not a test).
+"""Every figure of issue 16 in one run: int8 against float32 onnxruntime, onnxruntime against
+PyTorch eager, the compute bound, thread scaling and the int8 EPE change (not a test).
 
-For each size: ``zole.inference.predict`` in PyTorch, the exported deploy model in onnxruntime
-(``zole.onnx.export_onnx``, with the CPU rewrites of ``zole.onnx.optimize``) and the same
-export without the rewrites, all on one uint8 pair, plus a 2048 x 2048 float32 ``torch.matmul``
-(the compute bound: FLOPs of the layer table, ``bench_model.layer_flops``, over the matmul
-rate). Calls are interleaved round by round; medians of ``--repeats``. Both clocks are shown:
-wall time and the process's CPU time. On a shared machine the wall clock measures the load as
-much as the code; with one thread the CPU time does not (it still suffers cache and SMT
-contention), so the ratios are taken on CPU time. ``--profile`` adds onnxruntime's
-per-operator profile (SessionOptions.enable_profiling), aggregated by op type and by node.
+Rows (``--sizes``, default 768 and 1024; CPU time, medians of ``--repeats`` interleaved calls
+after a warm-up, every ratio taken between calls of the same run):
 
-    .venv/bin/python benchmarks/bench_onnx.py [--sizes 768 1024] [--width 1.0] [--repeats 5]
-                                              [--threads 1] [--profile] [--no-plain]
-    .venv/bin/python benchmarks/bench_onnx.py --int8 [--checkpoint CKPT] [--sizes 320 768]
+- int8 QDQ (``zole.onnx.quantize``, the default recipe) against float32 onnxruntime, both the
+  deploy export of ``--checkpoint`` (default: the shipped model);
+- the EPE change of int8 (``zole.onnx.quantize.int8_accuracy``, as ``tools/evaluate.py
+  --model`` measures it) on the target test split (phone), the source test split (synthetic)
+  and, with ``--real-pairs DIR``, a folder of real pairs (``--dataset folder``);
+- onnxruntime float32 against PyTorch eager (``zole.inference.predict``) for a random-weight
+  DispNetC of ``--width`` (default 1.0);
+- onnxruntime float32 against the compute bound: the FLOPs of the layer table
+  (``bench_model.layer_flops``) at the rate of a 2048 x 2048 float32 ``torch.matmul``;
+- onnxruntime float32 with ``--scaling-threads`` (default 2) against 1 thread, at the largest
+  size: the only row on wall time (CPU time adds the threads up).
 
-``--int8``: the int8 QDQ model (``zole.onnx.quantize``, calibrated on ``--calibration-pairs``
-PhoneStereo("train") pairs) against float32 onnxruntime, and with ``--checkpoint`` (trained
-weights) the EPE change on PhoneStereo("test") against PhoneGroundTruth("test").
+On a shared machine the wall clock measures the load as much as the code; with one thread the
+CPU time does not (it still suffers cache and memory contention). The header names the CPU
+model and its SIMD flags (/proc/cpuinfo), which decide onnxruntime's int8 kernels: without
+AVX-512 VNNI / AVX-VNNI, x86 multiplies u8 x s8 with vpmaddubsw. ``--profile`` adds
+onnxruntime's per-operator profile (SessionOptions.enable_profiling) of both int8 and float32.
+
+    .venv/bin/python benchmarks/bench_onnx.py [--sizes 768 1024] [--repeats 3] [--profile]
+                                              [--checkpoint CKPT] [--real-pairs DIR]
+                                              [--skip-accuracy] [--skip-pytorch]
+    .venv/bin/python benchmarks/bench_onnx.py --int8-study [--checkpoint CKPT]
+
+``--int8-study``: the calibration methods compared and the per-layer sensitivity sweep of
+``zole.onnx.quantize`` (about 20 minutes on one core), the measurements its defaults come from.
 """
 from __future__ import annotations
 
@@ -24,11 +36,12 @@ import argparse
 import collections
 import json
 import os
+import platform
 import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable, Dict
+from typing import Callable, Dict, List
 
 import numpy as np
 import onnxruntime
@@ -38,8 +51,30 @@ from bench_model import MATMUL_SIZE, layer_flops
 from zole.checkpoint import load_checkpoint
 from zole.inference import predict
 from zole.models import DispNetC
-from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, export_onnx
+from zole.onnx.export import export_onnx
 from zole.onnx_runtime import StereoSession
+
+# The /proc/cpuinfo flags that pick onnxruntime's (MLAS) float32 and int8 kernels.
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx_vnni", "avx512f", "avx512bw",
+              "avx512vl", "avx512_vnni", "amx_int8", "asimd", "asimddp", "i8mm", "sve")
+
+
+def cpu_description() -> str:
+    """'MODEL, N cores; SIMD: flags' from /proc/cpuinfo (platform.processor() elsewhere)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip().lower()
+        if key in ("model name", "cpu model", "hardware") and value.strip():
+            model = value.strip()
+        elif key in ("flags", "features"):
+            flags |= set(value.split())
+    simd = " ".join(flag for flag in SIMD_FLAGS if flag in flags) or "unknown"
+    return f"{model}, {os.cpu_count()} logical cores; SIMD: {simd}"
 
 
 def interleaved(functions: Dict[str, Callable[[], object]], repeats: int):
@@ -58,11 +93,10 @@ def interleaved(functions: Dict[str, Callable[[], object]], repeats: int):
             {name: statistics.median(values) for name, values in cpu.items()})
 
 
-def profile_table(model_path: Path, left, right, threads: int, folder: str, runs: int = 2,
-                  top: int = 12):
-    """onnxruntime's per-operator profile of ``runs`` calls after one warm-up call: kernel
-    milliseconds per call by op type and for the slowest nodes."""
-    session = StereoSession(model_path, threads=threads, profile=os.path.join(folder, "profile"))
+def profile_table(model_path: Path, left, right, folder: str, runs: int = 2, top: int = 14):
+    """onnxruntime's per-operator profile (1 thread) of ``runs`` calls after a warm-up call:
+    kernel milliseconds per call by op type, and the slowest nodes (markdown lines)."""
+    session = StereoSession(model_path, threads=1, profile=os.path.join(folder, "profile"))
     for _ in range(runs + 1):
         session.run(left, right)
     events = json.loads(Path(session.end_profiling()).read_text())
@@ -79,71 +113,54 @@ def profile_table(model_path: Path, left, right, threads: int, folder: str, runs
         by_node[node] += event["dur"] / 1000.0 / runs
         kinds[node] = op_type
     total = sum(by_type.values())
-    print(f"  onnxruntime profile (wall time, {runs} calls): kernels {total:.0f} ms per call")
-    for op_type, ms in by_type.most_common(top):
-        print(f"    {op_type:26s} {ms:8.1f} ms {100 * ms / total:5.1f}%")
-    print("  slowest nodes:")
-    for node, ms in by_node.most_common(top):
-        print(f"    {node[:56]:56s} {kinds[node]:16s} {ms:7.1f} ms")
+    lines = [f"kernels {total:.1f} ms per call (wall, {runs} calls)", "",
+             "| op type | ms | share |", "|---|---:|---:|"]
+    lines += [f"| {op} | {ms:.1f} | {100 * ms / total:.1f}% |" for op, ms in
+              by_type.most_common(top)]
+    lines += ["", "| slowest nodes | op | ms |", "|---|---|---:|"]
+    lines += [f"| {node[:60]} | {kinds[node]} | {ms:.1f} |" for node, ms in
+              by_node.most_common(top)]
+    return lines
 
 
-def compare_float(model, args, folder, rng) -> None:
-    """onnxruntime (with and without the rewrites) against PyTorch and the compute bound."""
-    optimized = export_onnx(model, Path(folder) / "deploy.onnx")
-    plain = None if args.no_plain else export_onnx(model, Path(folder) / "plain.onnx",
-                                                   optimize=False)
-    for size in args.sizes:
-        left, right = _pair(rng, size)
-        total = sum(layer_flops(model, size, size).values())
-        a = torch.randn(MATMUL_SIZE, MATMUL_SIZE)
-        b = torch.randn(MATMUL_SIZE, MATMUL_SIZE)
-        functions = {"pytorch": lambda: predict(model, left, right)}
-        sessions = {"onnxruntime": StereoSession(optimized, threads=args.threads)}
-        if plain is not None:
-            sessions["onnxruntime, no rewrites"] = StereoSession(plain, threads=args.threads)
-        for name, session in sessions.items():
-            functions[name] = lambda session=session: session.run(left, right)
-        functions["matmul"] = lambda: torch.matmul(a, b)
-        wall, cpu = interleaved(functions, args.repeats)
-        rate = 2.0 * MATMUL_SIZE ** 3 / cpu["matmul"]
-        bound = total / rate
-        print(f"\n{size}x{size}: {total / 1e9:.1f} GFLOP; float32 matmul {rate / 1e9:.1f} "
-              f"GFLOP/s (CPU time) -> compute bound {bound:.3f} s")
-        print(f"  {'':26s} {'wall s':>8s} {'CPU s':>8s} {'CPU/bound':>10s} {'CPU/pytorch':>12s}")
-        for name in functions:
-            if name != "matmul":
-                print(f"  {name:26s} {wall[name]:8.3f} {cpu[name]:8.3f} "
-                      f"{cpu[name] / bound:10.2f} {cpu[name] / cpu['pytorch']:12.2f}")
-        if args.profile:
-            profile_table(optimized, left, right, args.threads, folder)
+def gemm_ceiling(repeats: int) -> str:
+    """The int8 speed-up's ceiling on this CPU: onnxruntime's (MLAS) uint8 x int8 GEMM
+    (QLinearMatMul) against its float32 GEMM (MatMul), 1 thread, one 2048^3 product each."""
+    from onnx import TensorProto, helper, numpy_helper
+    n = MATMUL_SIZE
+    rng = np.random.default_rng(0)
 
+    def session(nodes, inputs, initializers):
+        graph = helper.make_graph(nodes, "gemm", inputs, [helper.make_tensor_value_info(
+            "y", TensorProto.FLOAT if nodes[0].op_type == "MatMul" else TensorProto.UINT8,
+            [n, n])], initializers)
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)],
+                                  ir_version=9)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = 1
+        return onnxruntime.InferenceSession(model.SerializeToString(), options,
+                                            providers=["CPUExecutionProvider"])
 
-def compare_int8(model, args, folder, rng) -> None:
-    """int8 QDQ (zole.onnx.quantize) against float32 onnxruntime: latency at ``--sizes`` and,
-    for a trained ``--checkpoint``, the EPE on PhoneStereo("test") (PhoneGroundTruth)."""
-    from zole.onnx.quantize import evaluate_quantization, quantize_int8
-    float_model = export_onnx(model, Path(folder) / "float.onnx")
-    folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
-    int8_model = quantize_int8(folded, Path(folder) / "int8.onnx",
-                               calibration_pairs=args.calibration_pairs)
-    for size in args.sizes:
-        left, right = _pair(rng, size)
-        sessions = {"float32": StereoSession(float_model, threads=args.threads),
-                    "int8": StereoSession(int8_model, threads=args.threads)}
-        functions = {name: (lambda session=session: session.run(left, right))
-                     for name, session in sessions.items()}
-        wall, cpu = interleaved(functions, args.repeats)
-        print(f"\n{size}x{size}: float32 {wall['float32']:.3f} s wall {cpu['float32']:.3f} s CPU;"
-              f" int8 {wall['int8']:.3f} s wall {cpu['int8']:.3f} s CPU; int8 speed-up "
-              f"{cpu['float32'] / cpu['int8']:.2f}x (CPU time)")
-        if args.profile:
-            profile_table(int8_model, left, right, args.threads, folder)
-    if args.checkpoint:
-        result = evaluate_quantization(float_model, int8_model, threads=args.threads)
-        print(f"\nPhoneStereo('test'), {result['pairs']:.0f} pairs: EPE float32 "
-              f"{result['epe_float32']:.3f} px, int8 {result['epe_int8']:.3f} px (change "
-              f"{result['epe_int8'] - result['epe_float32']:+.3f}); median latency "
-              f"{result['seconds_float32'] * 1000:.1f} / {result['seconds_int8'] * 1000:.1f} ms")
+    scalars = [numpy_helper.from_array(np.array(value, dtype), name) for name, value, dtype in (
+        ("sa", 0.02, np.float32), ("za", 128, np.uint8), ("sb", 0.01, np.float32),
+        ("zb", 0, np.int8), ("sy", 0.5, np.float32), ("zy", 128, np.uint8))]
+    weight_f = rng.standard_normal((n, n)).astype(np.float32)
+    weight_q = rng.integers(-127, 128, (n, n), dtype=np.int8)
+    float_session = session([helper.make_node("MatMul", ["a", "b"], ["y"])],
+                            [helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n])],
+                            [numpy_helper.from_array(weight_f, "b")])
+    int8_session = session([helper.make_node("QLinearMatMul", ["a", "sa", "za", "b", "sb", "zb",
+                                                                "sy", "zy"], ["y"])],
+                           [helper.make_tensor_value_info("a", TensorProto.UINT8, [n, n])],
+                           [numpy_helper.from_array(weight_q, "b")] + scalars)
+    a_f = rng.standard_normal((n, n)).astype(np.float32)
+    a_q = rng.integers(0, 256, (n, n), dtype=np.uint8)
+    _, cpu = interleaved({"float32": lambda: float_session.run(None, {"a": a_f}),
+                          "int8": lambda: int8_session.run(None, {"a": a_q})}, repeats)
+    rate = {name: 2.0 * n ** 3 / seconds / 1e9 for name, seconds in cpu.items()}
+    return (f"| int8 GEMM vs float32 GEMM in onnxruntime, {n}³, the ceiling of the int8 "
+            f"speed-up | {cpu['float32'] / cpu['int8']:.2f}x ({rate['int8']:.0f} / "
+            f"{rate['float32']:.0f} GOP/s) | - |")
 
 
 def _pair(rng, size):
@@ -151,34 +168,164 @@ def _pair(rng, size):
     return left, np.ascontiguousarray(np.roll(left, -8, axis=1))
 
 
+def int8_rows(args, folder, rng) -> List[str]:
+    """int8 against float32 onnxruntime (and the EPE change) for the checkpoint."""
+    from zole.onnx.quantize import DEFAULT_CALIBRATION_PAIRS, int8_accuracy, quantize_int8
+    model = load_checkpoint(args.checkpoint)
+    label = f"{model.arch} width {model.width:g} ({Path(args.checkpoint or 'shipped').name})"
+    float_model = export_onnx(model, Path(folder) / "float.onnx")
+    folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
+    int8_model = quantize_int8(folded, Path(folder) / "int8.onnx",
+                               calibration_pairs=DEFAULT_CALIBRATION_PAIRS)
+    rows, profiles = [], []
+    speedups = []
+    for size in args.sizes:
+        left, right = _pair(rng, size)
+        sessions = {"float32": StereoSession(float_model, threads=1),
+                    "int8": StereoSession(int8_model, threads=1)}
+        _, cpu = interleaved({name: (lambda session=session: session.run(left, right))
+                              for name, session in sessions.items()}, args.repeats)
+        speedups.append(f"{cpu['float32'] / cpu['int8']:.2f}x ({cpu['float32']:.3f} s / "
+                        f"{cpu['int8']:.3f} s)")
+        if args.profile:
+            for name, path in (("int8", int8_model), ("float32", float_model)):
+                profiles += ["", f"#### {name}, {label}, {size}x{size}, 1 thread", ""]
+                profiles += profile_table(path, left, right, folder)
+    sizes = " / ".join(f"{size}²" for size in args.sizes)
+    rows.append(f"| int8 QDQ vs float32 onnxruntime, {label}, {sizes} | "
+                f"{' / '.join(speedups)} faster | >= 2.0x |")
+    if not args.skip_accuracy:
+        splits = [("target test split (phone test)", "phone", "test", None),
+                  ("source test split (synthetic test)", "synthetic", "test", None)]
+        if args.real_pairs:
+            splits.append((f"real pairs ({args.real_pairs})", "folder", "test", args.real_pairs))
+        for title, kind, split, root in splits:
+            result = int8_accuracy({"float32": float_model, "int8": int8_model}, kind, split,
+                                   root, args.eval_pairs)
+            before, after = result["float32"]["epe"], result["int8"]["epe"]
+            pairs = int(result["int8"]["pairs"])
+            rows.append(f"| EPE change of int8, {title}, {pairs} pairs | {after - before:+.3f} px"
+                        f" ({before:.3f} -> {after:.3f}) | <= 0.1 px |")
+    return rows, profiles
+
+
+STUDY_METHODS = ("minmax", "entropy", "percentile:99.5", "percentile:99.9", "percentile:99.99",
+                 "percentile")
+
+
+def int8_study(args, folder) -> List[str]:
+    """The calibration comparison (EPE change of each method on the phone val and test
+    splits) and the per-layer sensitivity sweep (phone val; ``DEFAULT_CALIBRATION`` ranges):
+    what ``DEFAULT_CALIBRATION`` and ``DEFAULT_FLOAT_LAYERS`` were chosen from."""
+    from zole.onnx.quantize import (DEFAULT_CALIBRATION, DEFAULT_CALIBRATION_PAIRS,
+                                    DEFAULT_FLOAT_LAYERS, calibrate, int8_accuracy,
+                                    quantize_with_ranges, sensitivity_sweep)
+    model = load_checkpoint(args.checkpoint)
+    folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
+    splits = (("val", args.study_val_pairs), ("test", None))
+    lines = [f"Calibration on {DEFAULT_CALIBRATION_PAIRS} PhoneStereo('train') pairs; "
+             f"float layers {list(DEFAULT_FLOAT_LAYERS)}; EPE change of int8 against float32 "
+             f"(the method is chosen on val, {args.study_val_pairs} pairs)", "",
+             "| calibration | phone val | phone test |", "|---|---:|---:|"]
+    ranges = {}
+    for method in STUDY_METHODS:
+        ranges[method] = calibrate(folded, method, DEFAULT_CALIBRATION_PAIRS)
+        path = quantize_with_ranges(folded, Path(folder) / "study.onnx", ranges[method])
+        changes = []
+        for split, pairs in splits:
+            result = int8_accuracy({"float32": folded, "int8": path}, "phone", split, None,
+                                   pairs)
+            changes.append(f"{result['int8']['epe'] - result['float32']['epe']:+.3f}")
+        lines.append(f"| {method} | {' | '.join(changes)} |")
+    float_epe = int8_accuracy({"float32": folded}, "phone", "val")["float32"]["epe"]
+    sweep = sensitivity_sweep(folded, ranges.get(DEFAULT_CALIBRATION) or calibrate(
+        folded, DEFAULT_CALIBRATION), folder)
+    everything = sweep.pop("")
+    lines += ["", f"Sensitivity sweep ({DEFAULT_CALIBRATION}; phone val; float32 EPE "
+              f"{float_epe:.3f}, every layer int8 {everything:.3f}): EPE with one layer kept "
+              "float32, most sensitive first", "", "| layer kept float32 | EPE | won back |",
+              "|---|---:|---:|"]
+    lines += [f"| {layer} | {value:.3f} | {everything - value:+.3f} |"
+              for layer, value in sorted(sweep.items(), key=lambda item: item[1])]
+    return lines
+
+
+def float_rows(args, folder, rng) -> List[str]:
+    """onnxruntime float32 against PyTorch eager, the compute bound and thread scaling."""
+    torch.manual_seed(0)
+    model = DispNetC(args.width).eval()
+    path = export_onnx(model, Path(folder) / "random.onnx")
+    session = StereoSession(path, threads=1)
+    versus, bound_share, rows = [], "", []
+    for size in args.sizes:
+        left, right = _pair(rng, size)
+        a, b = torch.randn(MATMUL_SIZE, MATMUL_SIZE), torch.randn(MATMUL_SIZE, MATMUL_SIZE)
+        functions = {"onnxruntime": lambda: session.run(left, right),
+                     "matmul": lambda: torch.matmul(a, b)}
+        if not args.skip_pytorch:
+            functions["pytorch"] = lambda: predict(model, left, right)
+        _, cpu = interleaved(functions, args.repeats)
+        if "pytorch" in cpu:
+            versus.append(f"{cpu['pytorch'] / cpu['onnxruntime']:.2f}x ({cpu['pytorch']:.2f} s"
+                          f" / {cpu['onnxruntime']:.2f} s)")
+        rate = 2.0 * MATMUL_SIZE ** 3 / cpu["matmul"]
+        bound = sum(layer_flops(model, size, size).values()) / rate
+        bound_share = (f"{bound / cpu['onnxruntime']:.2f} of the matmul rate at {size}² "
+                       f"({rate / 1e9:.0f} GFLOP/s; {cpu['onnxruntime'] / bound:.2f}x the bound)")
+    sizes = " / ".join(f"{size}²" for size in args.sizes)
+    if versus:
+        rows.append(f"| onnxruntime float32 vs PyTorch eager, width {args.width:g}, {sizes} | "
+                    f"{' / '.join(versus)} faster | >= 1.2x |")
+    rows.append(f"| onnxruntime float32, share of the float32 compute bound | {bound_share} | "
+                ">= 0.85 |")
+    left, right = _pair(rng, args.sizes[-1])
+    threaded = StereoSession(path, threads=args.scaling_threads)
+    wall, _ = interleaved({"1": lambda: session.run(left, right),
+                           "n": lambda: threaded.run(left, right)}, args.repeats)
+    rows.append(f"| {args.scaling_threads} threads vs 1 thread, onnxruntime float32, width "
+                f"{args.width:g}, {args.sizes[-1]}² (wall; load average "
+                f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores) | "
+                f"{wall['1'] / wall['n']:.2f}x ({wall['1']:.2f} s / {wall['n']:.2f} s) | >= 1.8x |")
+    return rows
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[768, 1024])
     parser.add_argument("--width", type=float, default=1.0,
-                        help="DispNetC width of the random model (without --checkpoint)")
-    parser.add_argument("--checkpoint", help="time (and with --int8 evaluate) this model")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=1)
+                        help="DispNetC width of the random model timed against PyTorch")
+    parser.add_argument("--checkpoint", help="the model quantised (default: the shipped one)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--scaling-threads", type=int, default=2)
+    parser.add_argument("--eval-pairs", type=int, default=None,
+                        help="pairs of each test split (default: all)")
+    parser.add_argument("--real-pairs", help="a folder of real pairs to measure the EPE on")
     parser.add_argument("--profile", action="store_true")
-    parser.add_argument("--no-plain", action="store_true",
-                        help="skip the export without the CPU rewrites")
-    parser.add_argument("--int8", action="store_true",
-                        help="compare the int8 model with float32 instead of PyTorch")
-    parser.add_argument("--calibration-pairs", type=int, default=DEFAULT_CALIBRATION_PAIRS)
+    parser.add_argument("--skip-accuracy", action="store_true")
+    parser.add_argument("--skip-pytorch", action="store_true")
+    parser.add_argument("--study-val-pairs", type=int, default=192,
+                        help="--int8-study: PhoneStereo('val') pairs the methods are compared on")
+    parser.add_argument("--int8-study", action="store_true",
+                        help="print the calibration comparison and the sensitivity sweep only")
     args = parser.parse_args()
 
-    torch.manual_seed(0)
-    torch.set_num_threads(args.threads)
-    model = (load_checkpoint(args.checkpoint) if args.checkpoint
-             else DispNetC(args.width).eval())
-    print(f"torch {torch.__version__}, onnxruntime {onnxruntime.__version__}, "
-          f"{args.threads} thread(s), {model.arch} width {model.width}"
-          f"{' from ' + args.checkpoint if args.checkpoint else ' (random weights)'}; medians "
-          f"of {args.repeats}, interleaved; load average {os.getloadavg()[0]:.1f} on "
-          f"{os.cpu_count()} cores")
+    torch.set_num_threads(1)
+    print(f"CPU: {cpu_description()}")
+    print(f"torch {torch.__version__}, onnxruntime {onnxruntime.__version__}; 1 thread unless "
+          f"stated, CPU time, medians of {args.repeats} interleaved calls; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the start\n")
+    rng = np.random.default_rng(0)
+    if args.int8_study:
+        with tempfile.TemporaryDirectory(prefix="bench_onnx_") as folder:
+            print("\n".join(int8_study(args, folder)))
+        return
     with tempfile.TemporaryDirectory(prefix="bench_onnx_") as folder:
-        (compare_int8 if args.int8 else compare_float)(model, args, folder,
-                                                       np.random.default_rng(0))
+        int8, profiles = int8_rows(args, folder, rng)
+        rows = (["| figure | measured | goal |", "|---|---|---|"] + int8
+                + [gemm_ceiling(args.repeats)] + float_rows(args, folder, rng))
+    print("\n".join(rows))
+    if profiles:
+        print("\n### onnxruntime per-operator profiles\n" + "\n".join(profiles))
 
 
 if __name__ == "__main__":

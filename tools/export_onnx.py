@@ -6,7 +6,8 @@
 Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W x 3 BGR, any
 size; output ``disparity``: float32 N x H x W, positive, at the input size; see
 ``zole.onnx_runtime``). ``--raw``: the bare network. ``--quantize int8``: static QDQ int8 for
-phones, calibrated on PhoneStereo("train") pairs. All logic is in
+phones (convolutions and correlation), calibrated on PhoneStereo("train") pairs by the recipe
+of ``zole.onnx.quantize`` (99.9th-percentile ranges; docs/int8.md). All logic is in
 ``zole.checkpoint.export_checkpoint`` and ``zole.onnx.export``; the output is checked
 (writable, not the checkpoint) before the export starts, and its folder made. User errors end in
 one line on stderr and exit code 2.
@@ -36,7 +37,7 @@ def main(argv) -> int:
     parser.add_argument("--height", type=int, help="fix the input height (static shapes)")
     parser.add_argument("--width", type=int, help="fix the input width (static shapes)")
     parser.add_argument("--quantize", choices=QUANTIZATIONS, default=None,
-                        help="static int8 QDQ quantisation of the convolutions")
+                        help="static int8 QDQ quantisation (zole.onnx.quantize)")
     parser.add_argument("--calibration-pairs", type=int, default=DEFAULT_CALIBRATION_PAIRS,
                         help="PhoneStereo('train') pairs to calibrate int8 ranges on "
                              f"(default {DEFAULT_CALIBRATION_PAIRS})")

@@ -1,18 +1,24 @@
 """zole.onnx.quantize: the int8 QDQ deploy model runs, stays close to float32, keeps the float
-parts float, and its weights come back into a .pt."""
+parts float, runs its heavy ops as integer kernels, and its weights come back into a .pt."""
 import json
 
 import cv2
 import numpy as np
 import onnx
+import onnxruntime
 import pytest
 import torch
 
 from zole.checkpoint import export_checkpoint, load_any, save_checkpoint
 from zole.models import build_model
 from zole.onnx.export import export_onnx
-from zole.onnx.quantize import QUANTIZED_OPS, evaluate_quantization, quantize_int8
-from zole.onnx_runtime import META_ARCH, META_QUANTIZATION, StereoSession
+from onnx import TensorProto, helper, numpy_helper
+
+from zole.onnx.quantize import (DEFAULT_CALIBRATION, DEFAULT_FLOAT_LAYERS, QUANTIZED_OPS,
+                                calibrate, int8_accuracy, integer_data_movement,
+                                quantizable_layers, quantize_int8, quantize_with_ranges,
+                                sensitivity_sweep)
+from zole.onnx_runtime import META_ARCH, META_QUANTIZATION, StereoSession, session_options
 
 PHONE_SIZE = {"height": 64, "width": 96}  # small PhoneStereo pairs: fast calibration
 
@@ -40,11 +46,11 @@ def test_int8_model_is_standard_qdq_close_to_float(models):
     assert ops.count("QuantizeLinear") > 20 and ops.count("DequantizeLinear") > 20
     props = {prop.key: prop.value for prop in proto.metadata_props}
     recipe = json.loads(props[META_QUANTIZATION])
-    assert recipe["quantized_ops"] == list(QUANTIZED_OPS) and "2 PhoneStereo" in recipe[
-        "calibration"]
+    assert recipe["quantized_ops"] == list(QUANTIZED_OPS)
+    assert f"{DEFAULT_CALIBRATION} on 2 PhoneStereo" in recipe["calibration"]
     assert props[META_ARCH] == "DispNetC"
-    # The preprocessing, resizes, correlation and predict_flow1 stay float32: no int8 tensor
-    # is made inside them (QuantizeLinear of one of their tensors then read back in them).
+    # The preprocessing, the resizes and predict_flow1 stay float32: no int8 tensor is made
+    # inside them (a QuantizeLinear of one of their tensors read back in them).
     producers = {out: node for node in proto.graph.node for out in node.output}
     consumers = {}
     for node in proto.graph.node:
@@ -53,16 +59,23 @@ def test_int8_model_is_standard_qdq_close_to_float(models):
     assert all(node.op_type != "QuantizeLinear" for node in consumers["predict_flow1"])
     assert producers["predict_flow1"].op_type == "Conv"
     for node in proto.graph.node:
-        if not node.name.startswith(("deploy/", "/corr/")) or "Quantize" in node.op_type:
+        if not node.name.startswith("deploy/") or "Quantize" in node.op_type:
             continue
         for name in node.input:
             dequantize = producers.get(name)
-            if dequantize is None or dequantize.op_type != "DequantizeLinear":
-                continue
-            quantize = producers.get(dequantize.input[0])
-            source = producers.get(quantize.input[0]) if quantize is not None else None
-            assert node.name.startswith("/corr/") and not source.name.startswith(
-                ("deploy/", "/corr/")), (node.name, name)  # only conv2's int8 outputs enter
+            if dequantize is not None and dequantize.op_type == "DequantizeLinear":
+                quantize = producers.get(dequantize.input[0])
+                source = producers.get(quantize.input[0]) if quantize is not None else None
+                assert not source.name.startswith("deploy/"), (node.name, name)
+    # The correlation is quantised (its MatMul reads and writes int8) and no float round trip
+    # is left around its Pads (integer_data_movement).
+    matmul = next(node for node in proto.graph.node if node.op_type == "MatMul")
+    assert matmul.name.startswith("/corr/")
+    assert all(producers[name].op_type == "DequantizeLinear" for name in matmul.input)
+    assert [node.op_type for node in consumers[matmul.output[0]]] == ["QuantizeLinear"]
+    for node in proto.graph.node:
+        if node.op_type == "Pad" and node.name.startswith("/corr/"):
+            assert producers[node.input[0]].op_type != "DequantizeLinear", node.name
     rng = np.random.default_rng(0)
     left = cv2.resize(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8), (120, 90))
     right = np.ascontiguousarray(np.roll(left, -3, axis=1))
@@ -89,6 +102,97 @@ def test_int8_weights_come_back_within_a_quantisation_step(models):
         assert bool((error <= step / 2 + 1e-6).all()), key
 
 
+def test_heavy_ops_run_as_integer_kernels(models, tmp_path):
+    """What onnxruntime makes of the QDQ model: integer convolutions and correlation MatMul,
+    and no float Conv or MatMul left in the network but predict_flow1's and those of
+    DEFAULT_FLOAT_LAYERS."""
+    _, _, int8_model = models
+    options = session_options(threads=1)
+    options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
+    onnxruntime.InferenceSession(str(int8_model), options, providers=["CPUExecutionProvider"])
+    ops = [node.op_type for node in onnx.load(str(tmp_path / "optimized.onnx")).graph.node]
+    assert ops.count("QLinearConv") > 20 and ops.count("QLinearMatMul") == 1
+    assert ops.count("MatMul") == 0 and ops.count("FusedMatMul") == 0
+    scopes = tuple(f"/{layer}/" for layer in DEFAULT_FLOAT_LAYERS)
+    kept = sum(node.op_type == "Conv" and node.name.startswith(scopes)
+               for node in onnx.load(str(int8_model)).graph.node) if scopes else 0
+    assert ops.count("Conv") + ops.count("FusedConv") == 1 + kept  # predict_flow1 + kept
+
+
+def _pad_round_trip(constant: bool = True) -> onnx.ModelProto:
+    """x (uint8) -> DequantizeLinear -> Pad (zeros) -> QuantizeLinear -> DequantizeLinear -> y,
+    with a Shape of the first DequantizeLinear's output as a second output."""
+    scale = numpy_helper.from_array(np.array(0.25, np.float32), "scale")
+    zero = numpy_helper.from_array(np.array(7, np.uint8), "zero")
+    pads = numpy_helper.from_array(np.array([0, 2, 0, 3], np.int64), "pads")
+    nodes = [helper.make_node("DequantizeLinear", ["x", "scale", "zero"], ["xf"], name="dq"),
+             helper.make_node("Pad", ["xf", "pads"], ["pf"], name="pad",
+                              mode="constant" if constant else "reflect"),
+             helper.make_node("QuantizeLinear", ["pf", "scale", "zero"], ["pq"], name="q"),
+             helper.make_node("DequantizeLinear", ["pq", "scale", "zero"], ["y"], name="dq2"),
+             helper.make_node("Shape", ["xf"], ["shape"], name="shape")]
+    graph = helper.make_graph(
+        nodes, "pad", [helper.make_tensor_value_info("x", TensorProto.UINT8, [2, 4])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, 9]),
+         helper.make_tensor_value_info("shape", TensorProto.INT64, [2])],
+        [scale, zero, pads])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=9)
+
+
+def _run(model: onnx.ModelProto, x: np.ndarray):
+    session = onnxruntime.InferenceSession(model.SerializeToString(),
+                                           providers=["CPUExecutionProvider"])
+    return session.run(None, {"x": x})
+
+
+def test_integer_data_movement_is_exact():
+    x = np.random.default_rng(0).integers(0, 256, (2, 4), dtype=np.uint8)
+    model = _pad_round_trip()
+    expected = _run(model, x)
+    assert integer_data_movement(model) == {"Pad": 1, "Shape": 1}
+    onnx.checker.check_model(model)
+    ops = [node.op_type for node in model.graph.node]
+    assert ops == ["Pad", "DequantizeLinear", "Shape"]  # the float round trip is gone
+    got = _run(model, x)
+    assert np.abs(expected[0]).max() > 1.0
+    for a, b in zip(got, expected):
+        np.testing.assert_array_equal(a, b)
+    reflect = _pad_round_trip(constant=False)  # not zeros: must stay as it is
+    assert integer_data_movement(reflect)["Pad"] == 0
+    assert [node.op_type for node in reflect.graph.node].count("QuantizeLinear") == 1
+
+
+def test_calibration_methods_and_float_layers(models, tmp_path):
+    _, float_model, _ = models
+    with pytest.raises(ValueError, match="calibration method must be one of"):
+        calibrate(float_model, "median", 1, **PHONE_SIZE)
+    with pytest.raises(ValueError, match="the percentile must be a number"):
+        calibrate(float_model, "percentile:abc", 1, **PHONE_SIZE)
+    layers = quantizable_layers(onnx.load(str(float_model)))
+    assert layers[:3] == ["conv1", "conv2", "corr"] and "deconv5" in layers
+    assert "Convolution10" in layers and "Convolution11" not in layers  # predict_flow1's
+    minmax = calibrate(float_model, "minmax", 2, **PHONE_SIZE)
+    clipped = calibrate(float_model, "percentile:99.9", 2, **PHONE_SIZE)
+    name = "/conv1/Conv_output_0"
+    assert clipped[name].range_value[1] < minmax[name].range_value[1]
+    path = quantize_with_ranges(float_model, tmp_path / "q.onnx", minmax, ["conv3", "corr"])
+    proto = onnx.load(str(path))
+    weights = {tensor.name for tensor in proto.graph.initializer}
+    assert "conv3.weight" in weights and "conv3.weight_quantized" not in weights
+    assert "conv4.weight_quantized" in weights
+    producers = {out: node for node in proto.graph.node for out in node.output}
+    matmul = next(node for node in proto.graph.node if node.op_type == "MatMul")
+    assert not any(producers[name].op_type == "DequantizeLinear" for name in matmul.input)
+    assert not any(node.op_type == "QuantizeLinear" and matmul.output[0] in node.input
+                   for node in proto.graph.node)
+    recipe = json.loads({p.key: p.value for p in proto.metadata_props}[META_QUANTIZATION])
+    assert recipe["float_nodes"].endswith("conv3, corr")
+    sweep = sensitivity_sweep(float_model, minmax, tmp_path, ["conv1", "corr"], num_pairs=2,
+                              size=(64, 96))
+    assert sorted(sweep) == ["", "conv1", "corr"] and all(np.isfinite(list(sweep.values())))
+    assert len(set(sweep.values())) > 1 and not list(tmp_path.glob("sweep_*"))
+
+
 def test_export_tool_path_and_evaluation(tmp_path, models):
     model, float_model, int8_model = models
     save_checkpoint(tmp_path / "m.pt", model)
@@ -96,7 +200,8 @@ def test_export_tool_path_and_evaluation(tmp_path, models):
         export_checkpoint(tmp_path / "q.onnx", tmp_path / "m.pt", raw=True, quantize="int8")
     with pytest.raises(ValueError, match="int8 quantisation takes the deploy pipeline"):
         quantize_int8(export_onnx(model, tmp_path / "raw.onnx", raw=True), tmp_path / "q.onnx")
-    result = evaluate_quantization(float_model, int8_model, num_pairs=2, **PHONE_SIZE)
-    assert result["pairs"] == 2
-    assert np.isfinite(result["epe_float32"]) and np.isfinite(result["epe_int8"])
-    assert result["seconds_float32"] > 0 and result["seconds_int8"] > 0
+    result = int8_accuracy({"float32": float_model, "int8": int8_model}, "phone", "test",
+                           num_pairs=2, size=(64, 96))
+    assert result["float32"]["pairs"] == result["int8"]["pairs"] == 2
+    assert np.isfinite(result["float32"]["epe"]) and np.isfinite(result["int8"]["epe"])
+    assert result["float32"]["epe"] != result["int8"]["epe"]

@@ -1,55 +1,81 @@
-"""int8 deploy model for phones: onnxruntime's static QDQ quantisation of the convolutions.
+"""int8 deploy model for phones: static QDQ quantisation, calibrated and checked on the target
+domain.
 
-``quantize_int8(float_model, output)`` runs ``onnxruntime.quantization.quantize_static`` on a
-deploy-pipeline export: QuantFormat.QDQ (QuantizeLinear / DequantizeLinear pairs, standard
-ONNX operators; onnxruntime fuses them into int8 kernels when the session starts), weights int8
-symmetric per output channel, activations uint8 asymmetric (the u8 x s8 products of x86 VNNI
-and ARM dot-product kernels), MinMax ranges calibrated on ``calibration_pairs`` target-domain
-pairs (``PhoneStereo("train")``, ``PhoneCalibrationReader``). ``QUANTIZED_OPS`` are the
-convolutions and the ops between them (leaky ReLU, the decoder's Concat, the Add of the split
-iconv layers, the Slice / DepthToSpace / Split of the subpixel deconvolutions and of the two
-views), so that int8 tensors flow from one convolution to the next without a
-DequantizeLinear / QuantizeLinear round trip. The preprocessing, both Resizes, the
-correlation (a MatMul, Pad, Reshape, Slice chain on conv2's features), the last convolution
-(``predict_flow1``: as uint8 its range of some 60 px would be cut into 0.25 px steps) and the
-final scaling stay float32 (``float_nodes``). (Keeping conv1, on 3 channels, float as well
-was tried: its int8 kernel is slower, but the layout changes around a float conv1 cost as much.)
-The export is made with ``fold_weights=True`` so that the quantiser sees every
-convolution weight as an initializer and quantises it per channel (``zole.onnx.optimize``).
+``quantize_int8(float_model, output)`` quantises a deploy-pipeline export (made with
+``fold_weights=True``, so that every convolution weight is an initializer the quantiser can
+quantise per output channel, ``zole.onnx.optimize``) in two steps:
 
-``evaluate_quantization``: the EPE of both models on
-``PhoneStereo("test")`` against ``PhoneGroundTruth("test")`` and their median latency.
+1. ``calibrate``: the activation ranges over ``calibration_pairs`` target-domain pairs
+   (``PhoneStereo("train")``, ``PhoneCalibrationReader``) by ``DEFAULT_CALIBRATION``, chosen by
+   measurement (``docs/int8.md``): MinMax ranges are set by a few outlying activations; the
+   99.9th percentile of each activation's histogram keeps the step small where the values
+   are (the 99.5th already clips too much).
+2. ``quantize_with_ranges``: onnxruntime's QDQ quantiser (QuantizeLinear / DequantizeLinear
+   pairs, standard ONNX; onnxruntime fuses them into QLinearConv, QLinearMatMul,
+   QLinearConcat, QLinearLeakyRelu, ... when the session starts), weights int8 symmetric per
+   output channel, activations uint8 asymmetric (the u8 x s8 products of x86 and ARM
+   dot-product kernels), on ``QUANTIZED_OPS``: the convolutions, the ops between them (leaky
+   ReLU, the decoder's Concat, the Add of the split iconv layers, the Slice / DepthToSpace /
+   Split of the subpixel deconvolutions) and the correlation (its MatMul and the Pad,
+   Reshape, Slice, Transpose of its band), so that int8 tensors flow from conv2 to
+   predict_flow1 without float round trips. Float32 stay the deploy pipeline's own nodes
+   (preprocessing, both Resizes, the final scaling), the last convolution (``predict_flow1``)
+   and ``DEFAULT_FLOAT_LAYERS``, the layers whose quantisation costs the most EPE by the
+   per-layer ``sensitivity_sweep``. ``integer_data_movement`` then removes the float round
+   trips the quantiser leaves and onnxruntime does not (the correlation's Pad).
+
+``int8_accuracy`` measures a model as ``tools/evaluate.py --model`` does (the EPE on any
+dataset of ``zole.data.factory``); ``benchmarks/bench_onnx.py`` prints the EPE change on the
+phone and synthetic test splits and the speed-up, ``--int8-study`` the calibration comparison
+and the sweep.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import json
-import logging
-import statistics
 import tempfile
-import time
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence
 
 import numpy as np
 import onnx
-from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat,
-                                      QuantType, quantize_static)
+from onnx import helper
+from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantType,
+                                      create_calibrator)
+from onnxruntime.quantization.calibrate import TensorsData
+from onnxruntime.quantization.qdq_quantizer import QDQQuantizer
+from onnxruntime.quantization.quant_utils import load_model_with_shape_infer
 
 from zole.data import PhoneStereo
-from zole.data.phone import PhoneGroundTruth
+from zole.data.factory import evaluation_data
 from zole.io import atomic_write
-from zole.metrics import epe
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS
 from zole.onnx.pipeline import DEPLOY_NODE_PREFIX
 from zole.onnx_runtime import (DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH, META_QUANTIZATION,
                                RAW_OUTPUT, StereoSession)
 
-__all__ = ["DEFAULT_CALIBRATION_PAIRS", "QUANTIZED_OPS", "PhoneCalibrationReader",
-           "float_nodes", "quantize_int8", "evaluate_quantization"]
+__all__ = ["DEFAULT_CALIBRATION_PAIRS", "QUANTIZED_OPS", "CALIBRATION_METHODS",
+           "DEFAULT_CALIBRATION", "DEFAULT_FLOAT_LAYERS", "PhoneCalibrationReader",
+           "float_nodes", "quantizable_layers", "integer_data_movement", "calibrate",
+           "quantize_with_ranges", "quantize_int8", "int8_accuracy", "sensitivity_sweep"]
 
-# TorchScript names the correlation's nodes after the model attribute ``corr``.
-CORRELATION_SCOPE = "/corr/"
-QUANTIZED_OPS = ("Conv", "LeakyRelu", "Concat", "Add", "Slice", "DepthToSpace", "Split")
+QUANTIZED_OPS = ("Conv", "LeakyRelu", "Concat", "Add", "Slice", "DepthToSpace", "Split",
+                 "MatMul", "Pad", "Reshape", "Transpose")
+# onnxruntime's calibrators by the name the recipe uses. "percentile" keeps 99.999% of each
+# activation's histogram (onnxruntime's default; "percentile:P" keeps P%), Entropy minimises
+# the KL divergence of the 128-bin quantised histogram (TensorRT's method).
+CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
+                       "percentile": CalibrationMethod.Percentile,
+                       "entropy": CalibrationMethod.Entropy}
+# Chosen by measurement (docs/int8.md, ``benchmarks/bench_onnx.py --int8-study``): of MinMax,
+# Entropy and the 99.5th .. 99.999th percentiles, the 99.9th lost the least EPE on 192
+# PhoneStereo("val") pairs (+0.12 px; MinMax +0.60 px on the test split, 99.5th +0.73 on val).
+DEFAULT_CALIBRATION = "percentile:99.9"
+# Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweep on
+# PhoneStereo("val") (``sensitivity_sweep``, docs/int8.md): Convolution4 (iconv4) is the one
+# layer whose int8 error costs much (0.185 px of 48 val pairs; every other layer <= 0.02 px).
+DEFAULT_FLOAT_LAYERS: Sequence[str] = ("Convolution4",)
 
 
 class PhoneCalibrationReader(CalibrationDataReader):
@@ -72,60 +98,172 @@ class PhoneCalibrationReader(CalibrationDataReader):
         self.index = 0
 
 
-class _NoPreprocessingAdvice(logging.Filter):
-    """Drops quantize_static's advice to run its shape-inference pre-processing: the export
-    already has every shape the quantiser needs (its own notice, not a problem of ours)."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "pre-processing before quantization" not in record.getMessage()
-
-
 def _metadata(model: onnx.ModelProto) -> Dict[str, str]:
     return {prop.key: prop.value for prop in model.metadata_props}
 
 
-def float_nodes(model: onnx.ModelProto) -> List[str]:
-    """Nodes kept float32: the deploy pipeline's own (``deploy/``), the correlation's
-    (``/corr/``) and the one producing ``predict_flow1``."""
+def quantizable_layers(model: onnx.ModelProto) -> List[str]:
+    """The network's layers by their Caffe name, in graph order: the first scope of the node
+    names (``/conv3/Conv`` -> ``conv3``; the rewritten ``/Convolution10/Conv/blocked/...`` and
+    ``/deconv5/ConvTranspose/subpixel/...`` count as their layer) of every Conv and MatMul
+    (``corr``), except the one that makes ``predict_flow1``, which stays float32."""
+    layers: List[str] = []
+    for node in model.graph.node:
+        if (node.op_type in ("Conv", "MatMul") and node.name.startswith("/")
+                and RAW_OUTPUT not in node.output):
+            layer = node.name.split("/")[1]
+            if layer not in layers:
+                layers.append(layer)
+    return layers
+
+
+def float_nodes(model: onnx.ModelProto, float_layers: Iterable[str] = ()) -> List[str]:
+    """Nodes kept float32: the deploy pipeline's own (``deploy/``), the one producing
+    ``predict_flow1`` (as uint8 its range of some 60 px would be cut into 0.25 px steps) and
+    every node of the layers ``float_layers`` (scopes ``/<layer>/``)."""
+    scopes = (DEPLOY_NODE_PREFIX,) + tuple(f"/{layer}/" for layer in float_layers)
     return [node.name for node in model.graph.node
-            if node.name.startswith((DEPLOY_NODE_PREFIX, CORRELATION_SCOPE))
-            or RAW_OUTPUT in node.output]
+            if node.name.startswith(scopes) or RAW_OUTPUT in node.output]
 
 
-def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS,
-                  op_types=QUANTIZED_OPS, **phone_options) -> Path:
-    """Write the int8 QDQ model of the float deploy model ``float_model`` to ``output``
-    (atomically), its metadata_props kept and ``zole.quantization`` describing the recipe.
-    ``op_types``: the ONNX ops quantised (default ``QUANTIZED_OPS``)."""
+def _check_deploy(path: Path, model: onnx.ModelProto) -> None:
+    graph = _metadata(model).get(META_GRAPH)
+    if graph != GRAPH_DEPLOY:
+        raise ValueError(f"{path}: int8 quantisation takes the deploy pipeline "
+                         f"({META_GRAPH} = {GRAPH_DEPLOY!r}), got {graph!r}; export without --raw")
+
+
+def _consumers(model: onnx.ModelProto) -> Dict[str, List[onnx.NodeProto]]:
+    found: Dict[str, List[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            found.setdefault(name, []).append(node)
+    return found
+
+
+def integer_data_movement(model: onnx.ModelProto) -> Dict[str, int]:
+    """Rewrite the quantised graph in place so that int8 tensors stay int8 where the
+    quantiser leaves a float round trip onnxruntime does not remove by itself:
+
+    - ``DequantizeLinear -> Pad -> QuantizeLinear`` with one scale and zero point on both
+      sides (the quantiser shares them through a Pad) becomes a Pad of the uint8 tensor whose
+      fill is the zero point, the integer image of 0.0: exact. The correlation's skew Pad
+      copies the whole correlation matrix; in float32 it was 10% of the int8 run at 768 px.
+    - a ``Shape`` of a DequantizeLinear's output reads the quantised tensor instead (same
+      shape): otherwise onnxruntime gives the Shape its own copy of the DequantizeLinear and
+      dequantises the whole correlation matrix only to read its shape.
+
+    onnxruntime then drops the Q/DQ pairs around the Reshape, Slice and Transpose between them
+    (its QDQ propagation). Returns how many nodes of each kind were rewritten."""
+    producers = {out: node for node in model.graph.node for out in node.output}
+    consumers = _consumers(model)
+    dropped, counts = set(), {"Pad": 0, "Shape": 0}
+    for node in model.graph.node:
+        source = producers.get(node.input[0]) if node.input else None
+        if source is None or source.op_type != "DequantizeLinear":
+            continue
+        if node.op_type == "Shape":
+            node.input[0] = source.input[0]
+            counts["Shape"] += 1
+            continue
+        users = consumers.get(node.output[0], [])
+        mode = next((helper.get_attribute_value(a) for a in node.attribute if a.name == "mode"),
+                    b"constant")
+        if (node.op_type != "Pad" or mode not in (b"constant", "constant") or len(users) != 1
+                or users[0].op_type != "QuantizeLinear"
+                or list(users[0].input[1:3]) != list(source.input[1:3])
+                or (len(node.input) > 2 and node.input[2])):
+            continue
+        quantize = users[0]
+        node.input[0] = source.input[0]
+        inputs = list(node.input[:2]) + [source.input[2]]
+        del node.input[:]
+        node.input.extend(inputs)
+        node.output[0] = quantize.output[0]
+        dropped.add(quantize.name)
+        counts["Pad"] += 1
+    kept = [node for node in model.graph.node if node.name not in dropped]
+    consumers = _consumers(model)
+    outputs = {item.name for item in model.graph.output}
+    kept = [node for node in kept if node.op_type != "DequantizeLinear"
+            or consumers.get(node.output[0]) or node.output[0] in outputs]
+    del model.graph.node[:]
+    model.graph.node.extend(kept)
+    return counts
+
+
+def _method(method: str):
+    """(onnxruntime CalibrationMethod, its extra_options) of a ``CALIBRATION_METHODS`` key or
+    ``percentile:P`` (the P-th percentile of each activation's histogram)."""
+    name, _, value = method.partition(":")
+    if name not in CALIBRATION_METHODS or (value and name != "percentile"):
+        raise ValueError(f"calibration method must be one of {sorted(CALIBRATION_METHODS)} or "
+                         f"percentile:P, got {method!r}")
+    if not value:
+        return CALIBRATION_METHODS[name], {}
+    try:
+        percentile = float(value)
+    except ValueError:
+        percentile = -1.0
+    if not 50.0 < percentile <= 100.0:
+        raise ValueError(f"{method!r}: the percentile must be a number in (50, 100]")
+    return CALIBRATION_METHODS[name], {"percentile": percentile}
+
+
+def calibrate(float_model, method: str = DEFAULT_CALIBRATION,
+              calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS, op_types=QUANTIZED_OPS,
+              **phone_options) -> TensorsData:
+    """The activation ranges of ``float_model`` (a deploy export) over ``calibration_pairs``
+    PhoneStereo("train") pairs, by ``method`` (a key of ``CALIBRATION_METHODS``, or
+    ``percentile:P``): what ``quantize_static`` computes before it quantises, kept so that one
+    calibration serves many quantisations (the calibration study and the sensitivity sweep)."""
+    calibration_method, options = _method(method)
+    float_model = Path(float_model)
+    _check_deploy(float_model, onnx.load(str(float_model), load_external_data=False))
+    reader = PhoneCalibrationReader(calibration_pairs, **phone_options)
+    with tempfile.TemporaryDirectory(prefix="zole_calibrate_") as folder:
+        calibrator = create_calibrator(float_model, list(op_types),
+                                       augmented_model_path=str(Path(folder) / "augmented.onnx"),
+                                       calibrate_method=calibration_method,
+                                       providers=["CPUExecutionProvider"],
+                                       extra_options=options)
+        # The histogram calibrators print their progress to stdout; the command line's
+        # output is the exported file's name only.
+        with contextlib.redirect_stdout(io.StringIO()):
+            calibrator.collect_data(reader)
+            ranges = calibrator.compute_data()
+        del calibrator
+    return ranges
+
+
+def quantize_with_ranges(float_model, output, ranges: TensorsData,
+                         float_layers: Iterable[str] = DEFAULT_FLOAT_LAYERS,
+                         op_types=QUANTIZED_OPS,
+                         recipe: Optional[Mapping[str, object]] = None) -> Path:
+    """Write the int8 QDQ model of the deploy model ``float_model`` to ``output`` (atomically)
+    from the activation ``ranges`` of ``calibrate``: weights int8 symmetric per output channel,
+    activations uint8 asymmetric, ``op_types`` quantised except ``float_nodes(float_layers)``.
+    metadata_props are kept, and ``zole.quantization`` holds ``recipe`` (JSON)."""
     float_model, output = Path(float_model), Path(output)
     source = onnx.load(str(float_model))
-    props = _metadata(source)
-    if props.get(META_GRAPH) != GRAPH_DEPLOY:
-        raise ValueError(f"{float_model}: int8 quantisation takes the deploy pipeline "
-                         f"({META_GRAPH} = {GRAPH_DEPLOY!r}), got {props.get(META_GRAPH)!r}; "
-                         "export without --raw")
-    reader = PhoneCalibrationReader(calibration_pairs, **phone_options)
-    with tempfile.TemporaryDirectory(prefix="zole_quantize_") as folder:
-        quantized_path = Path(folder) / "int8.onnx"
-        advice = _NoPreprocessingAdvice()
-        logging.getLogger().addFilter(advice)
-        try:
-            quantize_static(str(float_model), str(quantized_path), reader,
-                            quant_format=QuantFormat.QDQ, per_channel=True,
-                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                            calibrate_method=CalibrationMethod.MinMax,
-                            op_types_to_quantize=list(op_types),
-                            nodes_to_exclude=float_nodes(source))
-        finally:
-            logging.getLogger().removeFilter(advice)
-        quantized = onnx.load(str(quantized_path))
-    recipe = {"method": "onnxruntime.quantization.quantize_static", "format": "QDQ",
-              "weights": "int8 symmetric, per output channel", "activations": "uint8 asymmetric",
-              "calibration": f"MinMax on {calibration_pairs} PhoneStereo('train') pairs",
-              "quantized_ops": list(op_types), "float_nodes": "deploy/*, /corr/*, predict_flow1"}
+    _check_deploy(float_model, source)
+    float_layers = list(float_layers)
+    # What quantize_static does once it has the ranges (per_channel, no reduce_range).
+    quantizer = QDQQuantizer(load_model_with_shape_infer(float_model), True, False,
+                             QuantType.QInt8, QuantType.QUInt8, ranges, [],
+                             float_nodes(source, float_layers), list(op_types), {})
+    quantizer.quantize_model()
+    quantizer.model.topological_sort()  # as quantize_static's save_model_to_file does
+    quantized = quantizer.model.model
+    integer_data_movement(quantized)
     kept = [prop for prop in source.metadata_props if prop.key != META_QUANTIZATION]
     del quantized.metadata_props[:]
     quantized.metadata_props.extend(kept)
+    recipe = {"method": "onnxruntime.quantization QDQQuantizer", "format": "QDQ",
+              "weights": "int8 symmetric, per output channel", "activations": "uint8 asymmetric",
+              "quantized_ops": list(op_types),
+              "float_nodes": ", ".join(["deploy/*", "predict_flow1"] + float_layers),
+              **dict(recipe or {})}
     quantized.metadata_props.add(key=META_QUANTIZATION, value=json.dumps(recipe, sort_keys=True))
     onnx.checker.check_model(quantized)
     with atomic_write(output) as temporary:
@@ -133,26 +271,51 @@ def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRAT
     return output
 
 
-def evaluate_quantization(float_model, int8_model, num_pairs: Optional[int] = None,
-                          threads: int = 1, **phone_options) -> Dict[str, float]:
-    """EPE (px, mean over pairs of the per-pair EPE) and median latency (s, wall) of both models
-    on ``num_pairs`` (default all) PhoneStereo("test") pairs with PhoneGroundTruth("test");
-    ``phone_options``: PhoneStereo's size options (height, width, ...)."""
-    dataset = PhoneStereo("test", num_pairs=num_pairs, **phone_options)
-    truth = PhoneGroundTruth.for_dataset(dataset)
-    sessions = {"float32": StereoSession(float_model, threads=threads),
-                "int8": StereoSession(int8_model, threads=threads)}
-    errors = {name: [] for name in sessions}
-    seconds = {name: [] for name in sessions}
-    for index in range(len(dataset)):
-        sample, disparity = dataset[index], truth[index]
-        for name, session in sessions.items():
-            start = time.perf_counter()
-            predicted = session.run(sample["left"], sample["right"])
-            seconds[name].append(time.perf_counter() - start)
-            errors[name].append(epe(predicted, disparity))
-    result = {"pairs": float(len(dataset))}
-    for name in sessions:
-        result[f"epe_{name}"] = float(np.mean(errors[name]))
-        result[f"seconds_{name}"] = statistics.median(seconds[name])
-    return result
+def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS,
+                  op_types=QUANTIZED_OPS, method: str = DEFAULT_CALIBRATION,
+                  float_layers: Iterable[str] = DEFAULT_FLOAT_LAYERS, **phone_options) -> Path:
+    """``calibrate`` then ``quantize_with_ranges``: the int8 QDQ model of the float deploy
+    model ``float_model`` (the recipe of the module docstring)."""
+    ranges = calibrate(float_model, method, calibration_pairs, op_types, **phone_options)
+    return quantize_with_ranges(float_model, output, ranges, float_layers, op_types, recipe={
+        "calibration": f"{method} on {calibration_pairs} PhoneStereo('train') pairs"})
+
+
+def int8_accuracy(models: Mapping[str, object], kind: str = "phone", split: str = "test",
+                  root: Optional[str] = None, num_pairs: Optional[int] = None,
+                  size=(320, 320), threads: int = 1) -> Dict[str, Dict[str, float]]:
+    """``{name: zole.evaluation.evaluate(...)}`` (pooled EPE, 3px, ...; PSNR/SSIM) of each
+    deploy model in ``models`` ({name: path}) on ``zole.data.factory.evaluation_data(kind,
+    split, root, num_pairs, size)``, run as ``tools/evaluate.py --model`` runs it."""
+    # Imported here: zole.evaluation imports the PyTorch side, which the quantiser does not need.
+    from zole.baselines import pairwise_predictor
+    from zole.evaluation import evaluate
+
+    dataset, ground_truth = evaluation_data(kind, split, root, num_pairs, tuple(size))
+    results = {}
+    for name, path in models.items():
+        session = StereoSession(path, threads=threads)
+        results[name] = evaluate(pairwise_predictor(session.predictor()), dataset, ground_truth,
+                                 batch_size=1)
+    return results
+
+
+def sensitivity_sweep(float_model, ranges: TensorsData, folder, layers: Optional[Sequence[str]]
+                      = None, kind: str = "phone", split: str = "val",
+                      num_pairs: Optional[int] = None, size=(320, 320),
+                      op_types=QUANTIZED_OPS) -> Dict[str, float]:
+    """Per-layer sensitivity: the EPE (``int8_accuracy``) of the int8 model with every layer
+    quantised (key ``""``) and, for each of ``layers`` (default ``quantizable_layers``), with
+    that one layer kept float32. The EPE a layer wins back when kept float is what its
+    quantisation costs. Models are written to ``folder``."""
+    float_model, folder = Path(float_model), Path(folder)
+    if layers is None:
+        layers = quantizable_layers(onnx.load(str(float_model), load_external_data=False))
+    found = {}
+    for layer in [""] + list(layers):
+        path = quantize_with_ranges(float_model, folder / f"sweep_{layer or 'all'}.onnx",
+                                    ranges, [layer] if layer else [], op_types)
+        found[layer] = int8_accuracy({layer: path}, kind, split, None, num_pairs,
+                                     size)[layer]["epe"]
+        path.unlink()
+    return found
