@@ -34,3 +34,16 @@ def no_training_extra(tmp_path_factory):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(fakes)] + [p for p in [env.get("PYTHONPATH")] if p])
     return env
+
+
+def _tiny_args(checkpoint, out, *extra):
+    return ["--checkpoint", checkpoint, "--out", str(out), "--image-size", "96", "128",
+            "--crop", "64", "64", "--batch-size", "4", "--num-target", "6", "--num-synthetic", "6",
+            "--num-val", "2", "--val-every", "2", "--threads", "1", "--device", "cpu", *extra]
+
+
+@pytest.fixture
+def tiny_args():
+    """CLI arguments of a seconds-long Algorithm 1 run on the embedded domains (tests of
+    tools/train_zole.py and of the reports on top of it)."""
+    return _tiny_args

@@ -53,7 +53,7 @@ def test_the_graph_is_read():
     assert len(MODULES) > 40
     assert "zole.pt_format" in GRAPH["zole.checkpoint"]
     assert "zole.onnx.weights" in GRAPH["zole.checkpoint"]  # the import inside _load_onnx
-    assert GRAPH["zole.training.zole_report"] >= {"zole.report", "zole.training.zole_train"}
+    assert GRAPH["zole.experiments.zole_report"] >= {"zole.report", "zole.training.zole_train"}
 
 
 def _shortest_way_back(module: str) -> List[str]:
@@ -86,7 +86,7 @@ def test_the_weights_modules_import_one_way():
     assert _reachable("zole.onnx_runtime") == {"zole.cli", "zole.io", "zole.zoom"}
 
 
-@pytest.mark.parametrize("name", ["zole.evaluation", "zole.scale_diversity", "zole.baselines",
+@pytest.mark.parametrize("name", ["zole.evaluation", "zole.experiments.scale_diversity", "zole.baselines",
                                   "zole.report", "zole.devices", "zole.inference"])
 def test_evaluation_imports_no_training_code(name):
     assert not any(module.startswith("zole.training") for module in _reachable(name))

@@ -20,13 +20,13 @@ Printed, and written to --output as premise.md, premise.json, config.json and co
     python tools/check_premise.py --checkpoint runs/zole/best.pt --zooms 1.5 --pairs 32
     python tools/check_premise.py --dataset kitti2015 --root KITTI/2015 --drift-crop 320 1216
 
-All logic is in ``zole.premise``.
+All logic is in ``zole.experiments.premise``.
 """
 import argparse
 import sys
 
 from zole.cli import add_dataclass_arguments, dataclass_from_arguments, run_cli
-from zole.premise import PremiseConfig, run_premise
+from zole.experiments.premise import PremiseConfig, run_premise
 
 
 def main(argv) -> int:

@@ -35,11 +35,11 @@ from zole.cli import (UserError, add_dataclass_arguments, check_writable_output,
                       dataclass_from_arguments, run_cli, same_path, write_resolved_config)
 from zole.config import ComputeOptions
 from zole.data import write_pfm
-from zole.data.factory import KINDS
+from zole.data.factory import KINDS, evaluation_data
 from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
 from zole.report import markdown_table, write_json
-from zole.scale_diversity import (evaluation_data, format_resolution, jsonable_metrics,
+from zole.experiments.scale_diversity import (format_resolution, jsonable_metrics,
                                   parse_resolution)
 from zole.zoom import rescaled
 

@@ -15,13 +15,13 @@ writes them into another document (markers appended when absent), --results-doc 
     python tools/reproduce.py --preset paper --device cuda --out runs/reproduce_paper
     python tools/reproduce.py --iterations 60 --results-doc notes.md   # an experiment
 
-All logic is in ``zole.reproduce``.
+All logic is in ``zole.experiments.reproduce``.
 """
 import argparse
 import sys
 
 from zole.cli import add_dataclass_arguments, dataclass_from_arguments, run_cli
-from zole.reproduce import Interrupted, ReproduceConfig, reproduce
+from zole.experiments.reproduce import Interrupted, ReproduceConfig, reproduce
 
 
 def main(argv) -> int:

@@ -10,13 +10,13 @@ of one pair at r = 1, 1.5, 2 (``scale_diversity.png``), all in --output.
     python tools/scale_diversity.py --dataset kitti2015 --root KITTI/2015 \\
         --resolutions 896x269 1280x384 1664x499 2048x614 2432x730
 
-All logic is in ``zole.scale_diversity``.
+All logic is in ``zole.experiments.scale_diversity``.
 """
 import argparse
 import sys
 
 from zole.cli import add_dataclass_arguments, dataclass_from_arguments, run_cli
-from zole.scale_diversity import ScaleDiversityConfig, run_scale_diversity
+from zole.experiments.scale_diversity import ScaleDiversityConfig, run_scale_diversity
 
 
 def main(argv) -> int:

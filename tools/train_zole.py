@@ -27,7 +27,7 @@ from zole.cli import run_cli
 
 def main(argv):
     from zole.training.zole_train import add_arguments, resolve_run
-    from zole.training.zole_report import train_and_report
+    from zole.experiments.zole_report import train_and_report
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)

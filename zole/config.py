@@ -97,6 +97,15 @@ class ZoleConfig:
         "help": "pixel: graph_weight x the mean of s^T L s over patches divided by the patch's "
                 "pixel count, the balance of eq. (4) with the per-pixel L1; patch: without the "
                 "division (the literal 1.5 x GraphLaplacianLayer, 400x stronger)"})
+    # 60 is the default by measurement (README, "The premise check"): with D from the current
+    # weights (1, Algorithm 1 as printed) target-only self-training collapses on the phone
+    # domain (mean disparity 0.35x in 30 iterations); with D from fixed weights it does not
+    # (1.01x)
+    teacher_every: int = field(default=60, metadata={
+        "help": "iterations between refreshes of the weights that compute the zoomed pseudo "
+                "ground truth D (eq. 1): 1 is Algorithm 1 as printed (D from the current "
+                "weights, every iteration); N > 1 keeps D's weights Theta(k) fixed for N "
+                "iterations, eq. (3)'s iteration k solved by N steps"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

@@ -22,10 +22,11 @@ from zole.cli import UserError
 from zole.config import ZoleConfig
 from zole.data import MixedStereo
 from zole.evaluation import model_predictor
+from zole.models import make_trainable
 from zole.training import zole_train
 from zole.training.engine import TrainingDiverged
 from zole.training.stream import BatchStream
-from zole.training.zole_train import ZoleRun, cpu_preset, resolve_run, train_zole
+from zole.training.zole_train import ZoleRun, ZoomTeacher, cpu_preset, resolve_run, train_zole
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -179,6 +180,27 @@ def test_model_predictor_scale_feeds_the_scaled_size(tiny_checkpoint):
     assert not torch.equal(scaled, model_predictor(model)(left, right))
     with pytest.raises(ValueError, match="not both"):
         model_predictor(model, resolution=(128, 171), scale=1.5)
+
+
+def test_zoom_teacher_keeps_its_copy_for_every_iterations_and_round_trips(tiny_checkpoint):
+    model = make_trainable(load_checkpoint(tiny_checkpoint))
+    assert ZoomTeacher(model, 1).at(5) is model  # Algorithm 1 as printed: the current weights
+    teacher = ZoomTeacher(model, 3)
+    first = teacher.at(0)
+    assert first is not model and not any(p.requires_grad for p in first.parameters())
+    start = {k: v.clone() for k, v in model.state_dict().items()}
+    with torch.no_grad():
+        model.conv1.weight.add_(1.0)
+    assert teacher.at(1) is first and teacher.at(2) is first  # fixed between refreshes
+    assert all(torch.equal(v, start[k]) for k, v in first.state_dict().items())
+    saved = teacher.state_dict()
+    refreshed = teacher.at(3)  # iteration 3: a copy of the weights as they are now
+    assert torch.equal(refreshed.conv1.weight, model.conv1.weight)
+    restored = ZoomTeacher(model, 3)
+    restored.load_state_dict(saved)  # a resume at iteration 2 gets the copy of iteration 0
+    assert restored.at(2).conv1.weight.equal(start["conv1.weight"])
+    with pytest.raises(ValueError, match="teacher_every"):
+        ZoomTeacher(model, 0)
 
 
 @pytest.mark.parametrize("mode", ["zole", "zole-s", "dispnetc-80", "tonioni"])

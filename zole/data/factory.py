@@ -142,4 +142,19 @@ class _OwnDisparity(_View):
         return self.dataset[index]["disp"]
 
 
-__all__ = ["KINDS", "EMBEDDED", "make_dataset", "make_ground_truth", "DOMAIN_SYNTHETIC"]
+def evaluation_data(kind: str, split: str = "test", root: Optional[str] = None,
+                    num_pairs: Optional[int] = None, size: Tuple[int, int] = (320, 320),
+                    seed: int = 0):
+    """``(dataset, ground_truth)`` to evaluate on: ``make_dataset`` with the phone domain's
+    hidden ground truth from ``make_ground_truth``; the readers carry theirs in the samples
+    (ground_truth None, which ``evaluate`` reads as "use the samples' disp")."""
+    dataset = make_dataset(kind, split, root, num_pairs, size, seed)
+    if len(dataset) == 0:
+        raise ValueError(f"dataset {kind!r} ({split}{', ' + root if root else ''}) has no pairs")
+    ground_truth = None
+    if kind == "phone":  # the only kind whose samples hide a ground truth that exists
+        ground_truth = make_ground_truth(kind, dataset, split, num_pairs, size, seed)
+    return dataset, ground_truth
+
+
+__all__ = ["KINDS", "EMBEDDED", "make_dataset", "make_ground_truth", "evaluation_data", "DOMAIN_SYNTHETIC"]

@@ -432,8 +432,12 @@ class Trainer:
                  validate: Optional[Callable[[], Dict[str, float]]] = None, val_every: int = 0,
                  best_key: Optional[str] = None, higher_is_better: bool = True,
                  metadata: Optional[dict] = None, dist_info: Optional[Distributed] = None,
-                 checkpoint_every: int = 100, progress: bool = True, description: str = "train"):
+                 checkpoint_every: int = 100, progress: bool = True, description: str = "train",
+                 step_state=None):
         self.model, self.optimizer, self.step = model, optimizer, step
+        # what the step keeps between iterations (state_dict / load_state_dict), saved in
+        # last.pt for an exact resume: Algorithm 1's teacher weights
+        self.step_state = step_state
         self.out_dir, self.iterations, self.lr_at = out_dir, iterations, lr_at
         self.validate, self.val_every = validate, val_every
         self.best_key, self.higher_is_better = best_key, higher_is_better
@@ -471,6 +475,8 @@ class Trainer:
         self._check_weights(iteration)
         state = {"iteration": iteration, "optimizer": self.optimizer.state_dict(),
                  "best_metric": self.best_metric, "history": self.history}
+        if self.step_state is not None:
+            state["step"] = self.step_state.state_dict()
         save_checkpoint(self.last_path, self.model, self._metadata(iteration),
                         extra={"training_state": state})
         self.saved_iteration = iteration
@@ -495,6 +501,8 @@ class Trainer:
         self.saved_iteration = self.start_iteration
         self.best_metric = state["best_metric"]
         self.history = list(state["history"])
+        if self.step_state is not None and "step" in state:
+            self.step_state.load_state_dict(state["step"])
         if self.dist.is_main:
             for name in ("log.jsonl", "validation.jsonl"):
                 rewrite_log(os.path.join(self.out_dir, name), self.start_iteration)

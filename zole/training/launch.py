@@ -56,6 +56,7 @@ class RunParts:
     higher_is_better: bool
     metadata: Dict[str, object]  # "source" and "training"; launch adds the command and recipe
     description: str
+    step_state: Optional[object] = None  # the step's own state for last.pt (see Trainer)
 
 
 def git_commit() -> str:
@@ -101,7 +102,8 @@ def launch(run: RunOptions, batch_size: int, build: Callable[[Distributed], RunP
                           run.out, parts.iterations, parts.learning_rate, validate=parts.validate,
                           val_every=parts.val_every, best_key=parts.best_key,
                           higher_is_better=parts.higher_is_better, metadata=metadata,
-                          dist_info=dist_info, progress=progress, description=parts.description)
+                          dist_info=dist_info, progress=progress, description=parts.description,
+                          step_state=parts.step_state)
         folder.begin()
         if dist_info.is_main:
             write_resolved_config(run.out, run, argv)

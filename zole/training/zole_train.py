@@ -7,7 +7,10 @@ as in the paper's phone experiment, whatever the pool sizes (``zole.data.mixed.M
 batch:
 
 - the zoomed pseudo ground truth, eq. (1): D = (1/r) down_r(S(up_r(P); Theta(k))), computed
-  with the current weights and no gradient (``zole.inference.predict_tensor(..., zoom=r)``);
+  without gradient (``zole.inference.predict_tensor(..., zoom=r)``) by the weights Theta(k) of
+  ``ZoomTeacher``: a copy refreshed every --teacher-every 60 iterations by default (eq. (3)'s
+  iteration k solved by 60 steps), or the current weights with --teacher-every 1, Algorithm 1
+  as printed, which collapses on the phone domain (the README says how that was measured);
 - the current estimate S(P; Theta(k)) is the training forward itself, detached;
 - the graph Laplacians come from (left image, current estimate, D) (``GraphLaplacianLayer``).
 
@@ -32,6 +35,7 @@ its left-right check passes (``zole.training.proxy``), no graph term.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import sys
@@ -112,6 +116,7 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--graph-normalization must be one of {', '.join(GRAPH_NORMALIZATIONS)}, "
                         f"got {cfg.graph_normalization!r}")
     for flag, value, least in (("--iterations", cfg.iterations, 1), ("--batch-size", cfg.batch_size, 1),
+                               ("--teacher-every", cfg.teacher_every, 1),
                                ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0)):
         if value < least:
             raise UserError(f"{flag} must be >= {least}, got {value}")
@@ -174,11 +179,57 @@ def _share(dist_info, local: float) -> float:
     return 0.0 if total == 0 else local * dist_info.world_size / total
 
 
-def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info):
+class ZoomTeacher:
+    """The weights that compute the zoomed pseudo ground truth D (eq. 1) at each iteration.
+
+    ``every`` 1: the current weights, Algorithm 1 as printed. ``every`` N > 1: a copy of the
+    weights taken at iterations 0, N, 2N, ... and kept for the N iterations that follow, so
+    that each block of N steps solves eq. (3)'s problem for one Theta(k). With D from the
+    current weights, the network chases its own shrinking output: ``tools/check_premise.py``'s
+    drift test measures that collapse and its absence with a fixed copy. The copy is part of
+    last.pt's training state (``state_dict``), so a resume is exact.
+    """
+
+    def __init__(self, model: torch.nn.Module, every: int):
+        if every < 1:
+            raise ValueError(f"teacher_every must be >= 1, got {every}")
+        self.model, self.every = model, int(every)
+        self.copy: Optional[torch.nn.Module] = None
+        self.taken_at: Optional[int] = None
+
+    def _take(self, iteration: int) -> None:
+        self.copy = copy.deepcopy(self.model).eval().requires_grad_(False)
+        self.taken_at = iteration
+
+    def at(self, iteration: int) -> torch.nn.Module:
+        """The network that computes D at ``iteration``."""
+        if self.every == 1:
+            return self.model
+        if self.copy is None or (iteration % self.every == 0 and self.taken_at != iteration):
+            self._take(iteration)
+        return self.copy
+
+    def state_dict(self) -> dict:
+        if self.copy is None:
+            return {}
+        return {"taken_at": self.taken_at, "weights": self.copy.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if not state:
+            self.copy, self.taken_at = None, None
+            return
+        self._take(int(state["taken_at"]))
+        self.copy.load_state_dict(state["weights"])
+
+
+def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
+              teacher: Optional[ZoomTeacher] = None):
     """The loss of one iteration of Algorithm 1 (one function for every mode). ``ddp_model``:
     the module the training forward goes through, ``model`` or its DistributedDataParallel
-    wrapper; the pseudo ground truth and the preprocessing use ``model`` itself."""
+    wrapper; the preprocessing uses ``model`` itself, and D the ``teacher``'s network
+    (default: ``ZoomTeacher(model, run.zole.teacher_every)``)."""
     cfg = run.zole
+    teacher = teacher if teacher is not None else ZoomTeacher(model, cfg.teacher_every)
     graph = dataclasses.asdict(cfg.graph)
     device = dist_info.device
 
@@ -191,8 +242,9 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info):
         if cfg.mode == "tonioni" and "proxy" in batch:
             target[is_target] = batch["proxy"].to(device)[is_target]
         elif cfg.mode != "dispnetc-80" and bool(is_target.any()):
-            # Eq. (1) with the current weights, no gradient: the zoomed pseudo ground truth D.
-            fine = predict_tensor(model, left[is_target], right[is_target], zoom=cfg.zoom)
+            # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
+            fine = predict_tensor(teacher.at(iteration), left[is_target], right[is_target],
+                                  zoom=cfg.zoom)
             if not all_finite([fine]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
             target[is_target] = fine
@@ -268,12 +320,13 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                   f"{' ' + run.target_root if run.target_root else ''}",
         "training": f"{cfg.mode} ({mode}), tools/train_zole.py",
     }
-    return RunParts(model, optimizer, lambda ddp_model: make_step(run, model, ddp_model, stream, dist_info),
+    teacher = ZoomTeacher(model, cfg.teacher_every)
+    return RunParts(model, optimizer, lambda ddp_model: make_step(run, model, ddp_model, stream, dist_info, teacher),
                     cfg.iterations, lambda it: cfg.solver.lr,
                     validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
                     val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
-                    metadata=metadata, description=cfg.mode)
+                    metadata=metadata, description=cfg.mode, step_state=teacher)
 
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
-           "resolve_run", "train_zole", "make_step"]
+           "resolve_run", "train_zole", "make_step", "ZoomTeacher"]

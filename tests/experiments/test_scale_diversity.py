@@ -1,4 +1,4 @@
-"""zole.scale_diversity and tools/scale_diversity.py: scales, ``zole.zoom.rescaled`` around a
+"""zole.experiments.scale_diversity and tools/scale_diversity.py: scales, ``zole.zoom.rescaled`` around a
 predictor against the network's own zoom/resolution path, and the sweep with its table and
 strip."""
 import json
@@ -13,10 +13,10 @@ from zole.cli import run_cli
 from zole.evaluation import model_predictor
 from zole.inference import predict_tensor
 from zole.models import build_model
-from zole.scale_diversity import DEFAULT_ZOOMS, Scale, parse_resolution, scales_of
+from zole.experiments.scale_diversity import DEFAULT_ZOOMS, Scale, parse_resolution, scales_of
 from zole.zoom import rescaled
 
-SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "scale_diversity.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "scale_diversity.py"
 
 
 @pytest.mark.parametrize("text, expected", [("1280x384", (384, 1280)), ("1024X1024", (1024, 1024)),

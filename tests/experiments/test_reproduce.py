@@ -10,11 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from zole import reproduce as rep
+from zole.experiments import reproduce as rep
 from zole.cli import UserError
 from zole.training.zole_train import ZoleRun
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _tiny_preset(run: ZoleRun) -> ZoleRun:

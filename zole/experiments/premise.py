@@ -37,14 +37,13 @@ from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import write_resolved_config
 from zole.config import ComputeOptions, ZoleConfig
 from zole.data import InMemoryCache, RandomCrop, collate_stereo
-from zole.data.factory import EMBEDDED, KINDS
+from zole.data.factory import EMBEDDED, KINDS, evaluation_data
 from zole.data.sample import DOMAIN_TARGET
 from zole.data.wrapper import DatasetWrapper
 from zole.devices import resolve_device
 from zole.evaluation import model_predictor
 from zole.metrics import THREE_PIXEL
 from zole.report import write_json
-from zole.scale_diversity import evaluation_data
 from zole.training.engine import Distributed, TrainingDiverged, build_optimizer
 from zole.training.stream import BatchStream
 from zole.models import make_trainable
@@ -117,6 +116,7 @@ class DriftResult:
 
     zoom: float
     iterations: int
+    teacher_every: int   # D's weights refreshed every this many iterations (1: the current ones)
     mean_before: float   # mean of S over every pixel of the evaluation pairs
     mean_after: float
     ratio: float         # mean_after / mean_before
@@ -372,14 +372,15 @@ def _check_crop(crop: Tuple[int, int], dataset) -> Tuple[int, int]:
 
 def self_train(model: torch.nn.Module, dataset, zoom: float, iterations: int = 30,
                batch_size: int = 2, crop: Tuple[int, int] = (256, 256), lr: float = PAPER_LR,
-               seed: int = 0, progress: bool = False) -> List[float]:
+               seed: int = 0, progress: bool = False, teacher_every: int = 1) -> List[float]:
     """Train ``model`` in place for ``iterations`` steps of target-only self-training on random
     ``crop``s of ``dataset``'s pairs; returns the L1 to D of each step.
 
     The step is Algorithm 1's own (``zole.training.zole_train.make_step``, mode ``zole-s``:
-    D from eq. (1) at ``zoom`` with the current weights, L1 of the full-resolution S to D),
-    with every pair a target pair; Adam as ``build_optimizer`` makes it (the paper's solver,
-    lr ``lr``, deconvolution biases frozen).
+    D from eq. (1) at ``zoom``, L1 of the full-resolution S to D), with every pair a target
+    pair; D's weights are refreshed every ``teacher_every`` iterations (1: the current
+    weights, Algorithm 1 as printed; ``ZoomTeacher``); Adam as ``build_optimizer`` makes it
+    (the paper's solver, lr ``lr``, deconvolution biases frozen).
     """
     if iterations < 0:
         raise ValueError(f"drift iterations must be >= 0, got {iterations}")
@@ -388,7 +389,8 @@ def self_train(model: torch.nn.Module, dataset, zoom: float, iterations: int = 3
     crop = _check_crop(crop, dataset)
     paper = ZoleConfig()
     cfg = replace(paper, mode="zole-s", zoom=float(zoom), batch_size=batch_size, crop=crop,
-                  iterations=iterations, solver=replace(paper.solver, lr=lr))
+                  iterations=iterations, solver=replace(paper.solver, lr=lr),
+                  teacher_every=teacher_every)
     run = ZoleRun(zole=cfg, seed=seed)
     device = next(model.parameters()).device
     stream = BatchStream(RandomCrop(_Unlabelled(dataset), crop, seed=seed), batch_size, seed)
@@ -414,21 +416,23 @@ def self_train(model: torch.nn.Module, dataset, zoom: float, iterations: int = 3
 def drift_test(model: torch.nn.Module, dataset, ground_truth=None,
                zooms: Sequence[float] = (1.0,) + DEFAULT_ZOOMS, iterations: int = 30,
                batch_size: int = 2, crop: Tuple[int, int] = (256, 256), lr: float = PAPER_LR,
-               seed: int = 0, eval_batch_size: int = 4,
-               progress: bool = False) -> List[DriftResult]:
-    """Part 3: for each r, a copy of ``model`` self-trained by ``self_train`` on the pairs of
-    ``dataset``, and the mean prediction (and EPE) over the same pairs before and after.
-    ``model`` itself is not changed."""
+               seed: int = 0, eval_batch_size: int = 4, progress: bool = False,
+               teacher_every: Sequence[int] = (1,)) -> List[DriftResult]:
+    """Part 3: for each D-weights refresh interval of ``teacher_every`` and each r, a copy of
+    ``model`` self-trained by ``self_train`` on the pairs of ``dataset``, and the mean
+    prediction (and EPE) over the same pairs before and after. ``model`` itself is not
+    changed."""
     before = prediction_summary(model_predictor(model), dataset, ground_truth, eval_batch_size)
     results = []
-    for zoom in zooms:
+    for every, zoom in [(every, zoom) for every in teacher_every for zoom in zooms]:
         trained = copy.deepcopy(model)
         losses = self_train(trained, dataset, zoom, iterations, batch_size, crop, lr, seed,
-                            progress)
+                            progress, teacher_every=every)
         after = prediction_summary(model_predictor(trained), dataset, ground_truth,
                                    eval_batch_size)
         results.append(DriftResult(
-            zoom=float(zoom), iterations=iterations, mean_before=before["mean"],
+            zoom=float(zoom), iterations=iterations, teacher_every=int(every),
+            mean_before=before["mean"],
             mean_after=after["mean"], ratio=float(_ratio(after["mean"], before["mean"])),
             epe_before=before["epe"], epe_after=after["epe"],
             loss_first=losses[0] if losses else math.nan,
@@ -450,6 +454,14 @@ def _percent(value) -> str:
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
+
+
+def _teacher_label(drift: DriftResult) -> str:
+    if drift.teacher_every == 1:
+        return "current (Algorithm 1 as printed)"
+    if drift.teacher_every >= drift.iterations:
+        return f"fixed (refreshed every {drift.teacher_every})"
+    return f"refreshed every {drift.teacher_every}"
 
 
 def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftResult]) -> str:
@@ -474,9 +486,10 @@ def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftRe
                        ["S: 3-px error"] + [_percent(v) for v in premise.s.bin_three_px]])
     far = (f"3-px error of S where the truth is at least a tenth of the top bin edge "
            f"({edges[-1] / 10:.1f} px): {_percent(premise.s.three_px_far)}.")
-    third = _table(["self-training r", "iterations", "mean S before", "mean S after", "after / before",
-                    "EPE before", "EPE after", "L1 to D first", "L1 to D last"],
-                   [[f"{d.zoom:g}" + (" (control)" if d.zoom == 1.0 else ""), str(d.iterations),
+    third = _table(["self-training r", "D's weights", "iterations", "mean S before", "mean S after",
+                    "after / before", "EPE before", "EPE after", "L1 to D first", "L1 to D last"],
+                   [[f"{d.zoom:g}" + (" (control)" if d.zoom == 1.0 and d.teacher_every == 1 else ""),
+                     _teacher_label(d), str(d.iterations),
                      _number(d.mean_before), _number(d.mean_after), _number(d.ratio),
                      _number(d.epe_before), _number(d.epe_after), _number(d.loss_first),
                      _number(d.loss_last)] for d in drift])
@@ -527,6 +540,7 @@ class PremiseConfig(ComputeOptions):
     drift_iterations: int = field(default=30, metadata={"help": "self-training iterations per r"})
     drift_batch_size: int = field(default=2, metadata={"help": "crops per self-training iteration"})
     drift_crop: Tuple[int, int] = field(default=(256, 256), metadata={"help": "H W of the self-training crops (multiples of 64)"})
+    drift_teacher_every: Tuple[int, ...] = field(default=(1, ZoleConfig().teacher_every), metadata={"help": "self-training runs per r, one per interval between refreshes of D's weights (1: the current weights, Algorithm 1 as printed; tools/train_zole.py's --teacher-every)"})
     drift_lr: float = field(default=PAPER_LR, metadata={"help": "self-training learning rate (the paper's)"})
     output: str = field(default="runs/premise", metadata={"help": "output folder"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -550,6 +564,9 @@ def _check_config(config: PremiseConfig) -> None:
         raise ValueError("--batch-size and --drift-batch-size must be >= 1")
     if config.drift_iterations < 0:
         raise ValueError(f"--drift-iterations must be >= 0, got {config.drift_iterations}")
+    if not config.drift_teacher_every or min(config.drift_teacher_every) < 1:
+        raise ValueError(f"--drift-teacher-every: give intervals >= 1, got "
+                         f"{' '.join(map(str, config.drift_teacher_every)) or 'none'}")
     if not (math.isfinite(config.drift_lr) and config.drift_lr >= 0):
         raise ValueError(f"--drift-lr must be >= 0, got {config.drift_lr}")
     if config.tolerance < 0:
@@ -584,7 +601,8 @@ def run_premise(config: PremiseConfig, argv: Optional[List[str]] = None) -> Dict
                                config.tolerance, config.batch_size, config.progress)
         drift = drift_test(model, dataset, truths, drift_zooms, config.drift_iterations,
                            config.drift_batch_size, config.drift_crop, config.drift_lr,
-                           config.seed, config.batch_size, config.progress)
+                           config.seed, config.batch_size, config.progress,
+                           config.drift_teacher_every)
         results[kind] = {"premise": premise, "drift": drift}
         title = f"Premise check: {name} on {kind} {config.split}, {len(dataset)} pairs"
         sections.append(premise_markdown(title, premise, drift))

@@ -1,5 +1,6 @@
-"""zole.premise and tools/check_premise.py: constructed predictors whose answers are known, the
+"""zole.experiments.premise and tools/check_premise.py: constructed predictors whose answers are known, the
 per-bin ratio on a known map, the drift test on a tiny DispNetC, and the tool's outputs."""
+import copy
 import json
 import math
 import runpy
@@ -12,9 +13,9 @@ import torch
 from zole.cli import run_cli
 from zole.data.sample import DOMAIN_SYNTHETIC, make_sample
 from zole.models import build_model
-from zole.premise import bin_edges, binned_ratio, drift_test, self_train, zoom_premise
+from zole.experiments.premise import bin_edges, binned_ratio, drift_test, self_train, zoom_premise
 
-SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "check_premise.py"
+SCRIPT = Path(__file__).resolve().parents[2] / "tools" / "check_premise.py"
 
 
 def _coded_pairs(count=3, height=16, width=24, seed=0):
@@ -162,6 +163,16 @@ def test_drift_test_without_learning_rate_keeps_the_mean(tiny_model, tiny_pairs)
     assert all(torch.equal(v, state[k]) for k, v in tiny_model.state_dict().items())
 
 
+def test_self_training_with_fixed_d_weights_differs_after_the_first_step(tiny_model, tiny_pairs):
+    # D's weights fixed at the start (teacher_every 10 > 3 iterations) or the current ones:
+    # the first step is the same (both are the start weights), the later ones are not
+    kwargs = dict(iterations=3, batch_size=1, crop=(64, 64), lr=1e-2)
+    fixed = self_train(copy.deepcopy(tiny_model), tiny_pairs, 1.5, teacher_every=10, **kwargs)
+    current = self_train(copy.deepcopy(tiny_model), tiny_pairs, 1.5, teacher_every=1, **kwargs)
+    assert fixed[0] == current[0]
+    assert fixed[1:] != current[1:]
+
+
 def test_self_train_refuses_a_crop_the_network_cannot_take(tiny_model, tiny_pairs):
     for crop in ((64, 100), (128, 128)):
         with pytest.raises(ValueError, match="crop"):
@@ -187,7 +198,8 @@ def test_tool_checks_both_embedded_domains(tiny_checkpoint, tmp_path, capsys):
         assert zoom["zoom"] == 1.5 and 0.0 <= zoom["closer"] <= 1.0
         assert zoom["holds"] == (zoom["closer"] > 0.5 and zoom["towards"] > 0.5)
         assert len(zoom["d"]["bin_ratio"]) == 3 and len(entry["premise"]["bin_edges"]) == 4
-        assert [d["zoom"] for d in entry["drift"]] == [1.0, 1.5]
+        assert [(d["teacher_every"], d["zoom"]) for d in entry["drift"]] == [
+            (1, 1.0), (1, 1.5), (60, 1.0), (60, 1.5)]  # Algorithm 1 as printed, the default
         assert all(d["iterations"] == 2 and d["mean_after"] is not None for d in entry["drift"])
     table = (tmp_path / "premise.md").read_text()
     assert table.count("### Premise check") == 2 and "| D (r = 1.5) |" in table

@@ -30,7 +30,7 @@ from zole.checkpoint import load_checkpoint
 from zole.cli import write_resolved_config
 from zole.config import ComputeOptions
 from zole.data import InMemoryCache, collate_stereo
-from zole.data.factory import KINDS, make_dataset, make_ground_truth
+from zole.data.factory import KINDS, evaluation_data
 from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
 from zole.report import markdown_table, save_comparison_strip, write_json
@@ -38,7 +38,7 @@ from zole.zoom import check_zoom
 
 __all__ = ["DEFAULT_ZOOMS", "STRIP_ZOOMS", "Scale", "ScaleDiversityConfig", "parse_resolution",
            "format_resolution", "scales_of", "scale_diversity", "save_zoom_strip",
-           "evaluation_data", "jsonable_metrics", "run_scale_diversity"]
+           "jsonable_metrics", "run_scale_diversity"]
 
 # Zoom ratios swept when neither --zooms nor --resolutions is given: the paper's r = 1, 1.5, 2
 # of Fig. 3 and the 1.2 .. 2 range it found to work for ZOLE.
@@ -105,21 +105,6 @@ class _Cached:
         if index not in self._maps:
             self._maps[index] = self.ground_truth[index]
         return self._maps[index]
-
-
-def evaluation_data(kind: str, split: str = "test", root: Optional[str] = None,
-                    num_pairs: Optional[int] = None, size: Tuple[int, int] = (320, 320),
-                    seed: int = 0):
-    """``(dataset, ground_truth)`` to evaluate on: ``make_dataset`` with the phone domain's
-    hidden ground truth from ``make_ground_truth``; the readers carry theirs in the samples
-    (ground_truth None, which ``evaluate`` reads as "use the samples' disp")."""
-    dataset = make_dataset(kind, split, root, num_pairs, size, seed)
-    if len(dataset) == 0:
-        raise ValueError(f"dataset {kind!r} ({split}{', ' + root if root else ''}) has no pairs")
-    ground_truth = None
-    if kind == "phone":  # the only kind whose samples hide a ground truth that exists
-        ground_truth = make_ground_truth(kind, dataset, split, num_pairs, size, seed)
-    return dataset, ground_truth
 
 
 def scale_diversity(predictor_at: Callable[[Scale], Callable], scales: Sequence[Scale], dataset,

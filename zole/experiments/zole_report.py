@@ -28,7 +28,7 @@ from zole.data.factory import make_dataset, make_ground_truth
 from zole.evaluation import evaluate, model_predictor
 from zole.report import markdown_table, plot_validation_curve, save_comparison_strip, write_json
 
-from .zole_train import ZoleRun, train_zole
+from zole.training.zole_train import ZoleRun, train_zole
 
 MODE_NAMES = {"zole": "ZOLE", "zole-s": "ZOLE-S", "dispnetc-80": "DispNetC-80", "tonioni": "Tonioni-style"}
 START = "shipped model (start)"

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from zole.cli import add_dataclass_arguments
-from zole.training import zole_report
-from zole.training.zole_report import (SGBM, START, adaptation_report, best_iteration, train_and_report,
+from zole.experiments import zole_report
+from zole.experiments.zole_report import (SGBM, START, adaptation_report, best_iteration, train_and_report,
                                        row_labels, with_changes)
 from zole.training.zole_train import ZoleRun, resolve_run
 

@@ -48,12 +48,12 @@ from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint, read_checkpoint
 from zole.cli import UserError, to_jsonable, write_resolved_config
 from zole.config import ComputeOptions
 from zole.data import InMemoryCache, collate_stereo
-from zole.data.factory import make_dataset
+from zole.data.factory import evaluation_data, make_dataset
 from zole.devices import resolve_device
 from zole.evaluation import evaluate, model_predictor
 from zole.report import (check_section, markdown_table, plot_validation_curves, replace_section,
                          save_comparison_strip, write_json)
-from zole.scale_diversity import (evaluation_data, format_resolution, jsonable_metrics,
+from zole.experiments.scale_diversity import (format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
 from zole.training.zole_train import ZoleRun, cpu_preset, train_zole
 
@@ -66,7 +66,7 @@ CLASSICAL = {"sgbm": "StereoSGBM (OpenCV)", "ad-census": "AD-Census"}
 TARGET_COLUMNS = ("psnr", "ssim", "epe", "3px")
 SYNTHETIC_COLUMNS = ("epe", "3px")
 # The document that --results-doc auto writes: the repository's (absent from an installed package).
-RESULTS_DOC = Path(__file__).resolve().parents[1] / "docs" / "RESULTS.md"
+RESULTS_DOC = Path(__file__).resolve().parents[2] / "docs" / "RESULTS.md"
 # The settings that make a run the documented one: --results-doc auto writes only when every one
 # of them is the default (out, device, threads and progress do not change what is measured).
 DOCUMENTED_SETTINGS = ("checkpoint", "modes", "classical", "iterations", "num_test", "resolutions",
@@ -204,7 +204,7 @@ def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
     else:
         # no last.pt: nothing to resume, so a folder a killed run left (logs only) starts afresh
         run = dataclasses.replace(run, overwrite=True)
-    _, result = train_zole(run, argv=["zole.reproduce", run.zole.mode], progress=progress)
+    _, result = train_zole(run, argv=["zole.experiments.reproduce", run.zole.mode], progress=progress)
     if result.stopped_early:
         raise Interrupted(f"{run.zole.mode} stopped at iteration {result.iteration}; "
                                 f"rerun the same command to continue")
