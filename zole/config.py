@@ -89,7 +89,7 @@ class ZoleConfig:
     crop: Tuple[int, int] = (640, 640)
     val_every: int = 500
     graph_weight: float = 1.5
-    # pixel is the default by measurement (README, "make demo and the graph normalisation"):
+    # pixel is the default by measurement (docs/RESULTS.md, "make demo and the graph normalisation"):
     # on the phone domain patch degraded the model from the first validation on, pixel's
     # best.pt beat the start and ZOLE-S
     graph_normalization: str = field(default="pixel", metadata={
@@ -99,8 +99,8 @@ class ZoleConfig:
                 "division (the literal 1.5 x GraphLaplacianLayer, 400x stronger)"})
     # 60 is the default by measurement (README, "The premise check"): with D from the current
     # weights (1, Algorithm 1 as printed) target-only self-training collapses on the phone
-    # domain (mean disparity 0.35x in 30 iterations); with D from fixed weights it does not
-    # (1.01x)
+    # domain (mean disparity 0.44x in 30 iterations at r = 1.5), with D's weights fixed it does
+    # not (0.98x); make demo: best.pt 3-px error -25.7% against -12.3% as printed
     teacher_every: int = field(default=60, metadata={
         "help": "iterations between refreshes of the weights that compute the zoomed pseudo "
                 "ground truth D (eq. 1): 1 is Algorithm 1 as printed (D from the current "
