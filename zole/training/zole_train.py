@@ -35,7 +35,6 @@ its left-right check passes (``zole.training.proxy``), no graph term.
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import sys
@@ -53,6 +52,7 @@ from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
 from zole.models import make_trainable
+from zole.pt_format import model_with_weights
 from zole.evaluation import evaluate, model_predictor
 
 from .engine import all_finite, build_optimizer, finite_predictions
@@ -198,7 +198,11 @@ class ZoomTeacher:
         self.taken_at: Optional[int] = None
 
     def _take(self, iteration: int) -> None:
-        self.copy = copy.deepcopy(self.model).eval().requires_grad_(False)
+        # Built from cloned tensors, not deep-copied: under DistributedDataParallel the
+        # model's parameters carry the reducer's hooks, which must not be copied.
+        weights = {name: value.detach().clone() for name, value in self.model.state_dict().items()}
+        config = {"arch": self.model.arch, "width": self.model.width}
+        self.copy = model_with_weights(config, weights, "the zoom teacher").eval().requires_grad_(False)
         self.taken_at = iteration
 
     def at(self, iteration: int) -> torch.nn.Module:
