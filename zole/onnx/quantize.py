@@ -47,7 +47,7 @@ from onnxruntime.quantization.calibrate import TensorsData
 from onnxruntime.quantization.qdq_quantizer import QDQQuantizer
 from onnxruntime.quantization.quant_utils import load_model_with_shape_infer
 
-from zole.data import PhoneStereo
+from zole.data import InMemoryCache, PhoneStereo
 from zole.data.factory import evaluation_data
 from zole.io import atomic_write
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS
@@ -287,11 +287,16 @@ def int8_accuracy(models: Mapping[str, object], kind: str = "phone", split: str 
     """``{name: zole.evaluation.evaluate(...)}`` (pooled EPE, 3px, ...; PSNR/SSIM) of each
     deploy model in ``models`` ({name: path}) on ``zole.data.factory.evaluation_data(kind,
     split, root, num_pairs, size)``, run as ``tools/evaluate.py --model`` runs it."""
+    dataset, ground_truth = evaluation_data(kind, split, root, num_pairs, tuple(size))
+    return _evaluate_models(models, dataset, ground_truth, threads)
+
+
+def _evaluate_models(models: Mapping[str, object], dataset, ground_truth,
+                     threads: int = 1) -> Dict[str, Dict[str, float]]:
     # Imported here: zole.evaluation imports the PyTorch side, which the quantiser does not need.
     from zole.baselines import pairwise_predictor
     from zole.evaluation import evaluate
 
-    dataset, ground_truth = evaluation_data(kind, split, root, num_pairs, tuple(size))
     results = {}
     for name, path in models.items():
         session = StereoSession(path, threads=threads)
@@ -311,11 +316,15 @@ def sensitivity_sweep(float_model, ranges: TensorsData, folder, layers: Optional
     float_model, folder = Path(float_model), Path(folder)
     if layers is None:
         layers = quantizable_layers(onnx.load(str(float_model), load_external_data=False))
+    # the pairs and their ground truth made once for every model of the sweep
+    dataset, ground_truth = evaluation_data(kind, split, None, num_pairs, tuple(size))
+    dataset = InMemoryCache(dataset)
+    if ground_truth is not None:
+        ground_truth = [ground_truth[index] for index in range(len(dataset))]
     found = {}
     for layer in [""] + list(layers):
         path = quantize_with_ranges(float_model, folder / f"sweep_{layer or 'all'}.onnx",
                                     ranges, [layer] if layer else [], op_types)
-        found[layer] = int8_accuracy({layer: path}, kind, split, None, num_pairs,
-                                     size)[layer]["epe"]
+        found[layer] = _evaluate_models({layer: path}, dataset, ground_truth)[layer]["epe"]
         path.unlink()
     return found
