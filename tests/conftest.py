@@ -1,3 +1,6 @@
+import signal
+import time
+
 import pytest
 import torch
 
@@ -58,3 +61,27 @@ def torch_generic_kernels():
     torch.set_num_threads(2)
     yield
     torch.set_num_threads(threads)
+
+
+def _stop_with_sigterm(process, ready, timeout=240):
+    """Wait until ``ready()`` while ``process`` runs, send it SIGTERM and return its
+    ``(stdout, stderr)``; a process still running when this fails is killed."""
+    try:
+        began = time.monotonic()
+        while not ready():
+            assert process.poll() is None, process.communicate()[1][-2000:]
+            assert time.monotonic() - began < timeout, "timed out"
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+        return process.communicate(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+
+
+@pytest.fixture
+def stop_with_sigterm():
+    """``stop_with_sigterm(process, ready)``: the SIGTERM half of the tools' stop-and-resume
+    tests."""
+    return _stop_with_sigterm

@@ -4,7 +4,6 @@ import argparse
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -156,7 +155,7 @@ def _iterations(path):
     return rows
 
 
-def test_sigkill_then_resume_then_sigterm(tmp_path):
+def test_sigkill_then_resume_then_sigterm(tmp_path, stop_with_sigterm):
     """SIGKILL leaves a stale lock (and maybe half a save, faked here); the resume takes the
     lock over, removes the leftovers, cuts the log back to the checkpoint; SIGTERM then saves
     last.pt and exits 143."""
@@ -176,15 +175,9 @@ def test_sigkill_then_resume_then_sigterm(tmp_path):
 
     second = subprocess.Popen(command + ["--resume"], env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
-    try:
-        _wait_for(lambda: max(_iterations(tmp_path / "log.jsonl"), default=0) >= saved + 2, second)
-        assert not orphan.exists()
-        second.send_signal(signal.SIGTERM)
-        out, err = second.communicate(timeout=240)
-    finally:
-        if second.poll() is None:
-            second.kill()
-            second.communicate()
+    out, err = stop_with_sigterm(
+        second, lambda: max(_iterations(tmp_path / "log.jsonl"), default=0) >= saved + 2)
+    assert not orphan.exists()
     assert second.returncode == 143, err[-2000:]
     assert "pretraining stopped (last.pt saved; continue with --resume)" in out
     logged = _iterations(tmp_path / "log.jsonl")

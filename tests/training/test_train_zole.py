@@ -7,11 +7,9 @@ import json
 import math
 import os
 import re
-import signal
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -19,7 +17,6 @@ import torch
 
 from zole.checkpoint import load_checkpoint, read_checkpoint
 from zole.cli import UserError
-from zole.config import ZoleConfig
 from zole.data import MixedStereo
 from zole.evaluation import model_predictor
 from zole.models import make_trainable
@@ -326,22 +323,13 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tiny_checkpoint, tiny_arg
     assert all(torch.isfinite(v).all() for v in saved["state_dict"].values())
 
 
-def test_sigterm_saves_last_pt_and_exits_143(tiny_checkpoint, tiny_args, tmp_path):
+def test_sigterm_saves_last_pt_and_exits_143(tiny_checkpoint, tiny_args, tmp_path, stop_with_sigterm):
     args = tiny_args(tiny_checkpoint, tmp_path, "--iterations", "100000", "--val-every", "0", "--no-report")
     tool = subprocess.Popen([sys.executable, os.path.join(ROOT, "tools", "train_zole.py"), *args],
                             env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    try:
-        began = time.monotonic()
-        while not (tmp_path / "log.jsonl").exists() or not (tmp_path / "log.jsonl").read_text():
-            assert tool.poll() is None and time.monotonic() - began < 240, tool.communicate()[1][-2000:]
-            time.sleep(0.2)
-        tool.send_signal(signal.SIGTERM)
-        out, err = tool.communicate(timeout=240)
-    finally:
-        if tool.poll() is None:
-            tool.kill()
-            tool.communicate()
+    log = tmp_path / "log.jsonl"
+    out, err = stop_with_sigterm(tool, lambda: log.exists() and log.read_text() != "")
     assert tool.returncode == 143, err[-2000:]
     done = read_checkpoint(tmp_path / "last.pt")["training_state"]["iteration"]
     assert done >= 1 and f"stopped at iteration {done}" in out
