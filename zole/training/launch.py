@@ -30,9 +30,10 @@ class RunOptions(ComputeOptions):
 
     out: str = field(default="runs/train", metadata={"help": "output folder"})
     resume: bool = field(default=False, metadata={"help": "continue the run in OUT from OUT/last.pt; "
-                                                          "only --iterations, --lr-steps (the schedule), "
-                                                          "--val-every, --threads and --device may differ "
-                                                          "from the run's settings"})
+                                                          "only the schedule (--iterations, and --lr-steps "
+                                                          "where the trainer has one), --val-every, "
+                                                          "--threads and --device may differ from the "
+                                                          "run's settings"})
     overwrite: bool = field(default=False, metadata={"help": "start OUT afresh: delete the run it holds (last.pt, "
                                                              "best.pt, the logs and reports) once this one is "
                                                              "set up"})
