@@ -65,6 +65,8 @@ class GraphConfig:
 ZOLE_MODES: Tuple[str, ...] = ("zole", "zole-s", "dispnetc-80", "tonioni")
 # How the graph term is weighed against the per-pixel L1 (zole.training.zole_train).
 GRAPH_NORMALIZATIONS: Tuple[str, ...] = ("patch", "pixel")
+# The level of the zoomed pseudo ground truth D (ZoleConfig.pseudo_level).
+PSEUDO_LEVELS: Tuple[str, ...] = ("zoomed", "unzoomed")
 # How the batches mix target and synthetic pairs (zole.data.mixed.MixedStereo).
 BATCH_MIXES: Tuple[str, ...] = ("fraction", "list")
 # The phone experiment's training pairs (Sec. 5.1): N_dom = 1900 target, N_syn = 8000
@@ -106,6 +108,12 @@ class ZoleConfig:
                 "ground truth D (eq. 1): 1 is Algorithm 1 as printed (D from the current "
                 "weights, every iteration); N > 1 keeps D's weights Theta(k) fixed for N "
                 "iterations, eq. (3)'s iteration k solved by N steps"})
+    pseudo_level: str = field(default="zoomed", metadata={
+        "choices": PSEUDO_LEVELS,
+        "help": "zoomed: D as eq. (1) gives it; unzoomed: D multiplied, per pair, by mean(S) / "
+                "mean(D) of the same weights at r = 1, so that D keeps what the zoom resolves "
+                "but not the level it shifts (a zoom that biases D low compounds at every refresh "
+                "of D's weights)"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

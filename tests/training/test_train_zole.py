@@ -19,11 +19,13 @@ from zole.checkpoint import load_checkpoint, read_checkpoint
 from zole.cli import UserError
 from zole.data import MixedStereo
 from zole.evaluation import model_predictor
+from zole.inference import predict_tensor
 from zole.models import make_trainable
 from zole.training import zole_train
 from zole.training.engine import TrainingDiverged
 from zole.training.stream import BatchStream
-from zole.training.zole_train import ZoleRun, ZoomTeacher, cpu_preset, resolve_run, train_zole
+from zole.training.zole_train import (ZoleRun, ZoomTeacher, cpu_preset, pseudo_ground_truth,
+                                      resolve_run, train_zole)
 
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -139,6 +141,14 @@ def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_p
     assert not out.exists()
 
 
+def test_an_unknown_pseudo_level_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))  # argparse's choices guard the CLI
+    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, pseudo_level="median"))
+    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, got 'median'"):
+        train_zole(run, argv=["test"], progress=False)
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_zoom_below_one_warns(tiny_args, tmp_path, capsys):
     run = _run(tiny_args(str(tmp_path / "absent.pt"), tmp_path / "out", "--zoom", "0.5"))
     with pytest.raises(FileNotFoundError):  # warned first, then stopped by the checkpoint
@@ -177,6 +187,30 @@ def test_model_predictor_scale_feeds_the_scaled_size(tiny_checkpoint):
     assert not torch.equal(scaled, model_predictor(model)(left, right))
     with pytest.raises(ValueError, match="not both"):
         model_predictor(model, resolution=(128, 171), scale=1.5)
+
+
+def test_unzoomed_pseudo_level_keeps_the_zoomed_shape_at_the_plain_mean(tiny_checkpoint):
+    model = load_checkpoint(tiny_checkpoint)
+    with torch.no_grad():  # predict_flow1 (Convolution11) biased to a positive disparity
+        model.Convolution11.bias.fill_(-4.0)
+    torch.manual_seed(0)
+    left, right = torch.rand(2, 3, 64, 128) * 255, torch.rand(2, 3, 64, 128) * 255
+    zoomed = pseudo_ground_truth(model, left, right, 1.5)
+    assert torch.equal(zoomed, predict_tensor(model, left, right, zoom=1.5))  # eq. (1)
+    unzoomed = pseudo_ground_truth(model, left, right, 1.5, "unzoomed")
+    plain = predict_tensor(model, left, right)
+    for pair in range(2):
+        factor = plain[pair].mean() / zoomed[pair].mean()
+        assert not torch.isclose(factor, torch.tensor(1.0), atol=1e-3)  # the case tests something
+        assert torch.allclose(unzoomed[pair], zoomed[pair] * factor, rtol=1e-5)
+        assert torch.isclose(unzoomed[pair].mean(), plain[pair].mean(), rtol=1e-5)
+    assert torch.equal(pseudo_ground_truth(model, left, right, 1, "unzoomed"), plain)
+    with pytest.raises(ValueError, match="level must be one of zoomed, unzoomed"):
+        pseudo_ground_truth(model, left, right, 1.5, "median")
+    with torch.no_grad():  # a D with no positive mean (a collapsed network) is left as it is
+        model.Convolution11.bias.fill_(4.0)
+    assert torch.equal(pseudo_ground_truth(model, left, right, 1.5, "unzoomed"),
+                       predict_tensor(model, left, right, zoom=1.5))
 
 
 def test_zoom_teacher_keeps_its_copy_for_every_iterations_and_round_trips(tiny_checkpoint):

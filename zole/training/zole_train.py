@@ -46,7 +46,7 @@ import torch
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
-from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, ZOLE_MODES, ZoleConfig
+from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
 from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
@@ -128,6 +128,8 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--zoom must be > 0, got {cfg.zoom}")
     if not (math.isfinite(cfg.solver.lr) and cfg.solver.lr > 0):
         raise UserError(f"--lr must be > 0, got {cfg.solver.lr}")
+    if cfg.pseudo_level not in PSEUDO_LEVELS:
+        raise UserError(f"--pseudo-level must be one of {', '.join(PSEUDO_LEVELS)}, got {cfg.pseudo_level!r}")
     if cfg.batch_mix not in BATCH_MIXES:
         raise UserError(f"--batch-mix must be one of {', '.join(BATCH_MIXES)}, got {cfg.batch_mix!r}")
     if cfg.batch_mix == "fraction":
@@ -226,6 +228,29 @@ class ZoomTeacher:
         self.copy.load_state_dict(state["weights"])
 
 
+def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: float,
+                        level: str = "zoomed") -> torch.Tensor:
+    """The zoomed pseudo ground truth D of eq. (1), B x 1 x H x W, without gradient.
+
+    ``level`` "zoomed": eq. (1) as printed. "unzoomed": each pair's D multiplied by
+    mean(S(P)) / mean(D), S(P) the same weights' prediction at r = 1, so that D keeps the
+    zoom's finer structure but not a shift of its level: on the embedded phone domain the
+    network predicts less disparity the more the pair is enlarged (mean prediction / truth
+    0.88 at r = 1, 0.84 at 4/3), so eq. (1)'s D is low, and each refresh of D's weights
+    starts from a model that D has pulled lower (docs/RESULTS.md measures that ratchet).
+    """
+    if level not in PSEUDO_LEVELS:
+        raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
+    fine = predict_tensor(model, left, right, zoom=zoom)
+    if level == "zoomed" or zoom == 1:
+        return fine
+    plain = predict_tensor(model, left, right).mean(dim=(1, 2, 3), keepdim=True)
+    mean = fine.mean(dim=(1, 2, 3), keepdim=True)
+    # a D with no disparity left to rescale (mean ~ 0) is kept as it is
+    factor = torch.where(mean > 1e-3, plain / mean.clamp_min(1e-3), torch.ones_like(mean))
+    return fine * factor
+
+
 def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
               teacher: Optional[ZoomTeacher] = None):
     """The loss of one iteration of Algorithm 1 (one function for every mode). ``ddp_model``:
@@ -247,8 +272,8 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
             target[is_target] = batch["proxy"].to(device)[is_target]
         elif cfg.mode != "dispnetc-80" and bool(is_target.any()):
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
-            fine = predict_tensor(teacher.at(iteration), left[is_target], right[is_target],
-                                  zoom=cfg.zoom)
+            fine = pseudo_ground_truth(teacher.at(iteration), left[is_target], right[is_target],
+                                       cfg.zoom, cfg.pseudo_level)
             if not all_finite([fine]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
             target[is_target] = fine
@@ -333,4 +358,4 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
-           "resolve_run", "train_zole", "make_step", "ZoomTeacher"]
+           "resolve_run", "train_zole", "make_step", "pseudo_ground_truth", "ZoomTeacher"]
