@@ -101,8 +101,9 @@ class ZoleConfig:
                 "division (the literal 1.5 x GraphLaplacianLayer, 400x stronger)"})
     # 60 is the default by measurement (README, "The premise check"): with D from the current
     # weights (1, Algorithm 1 as printed) target-only self-training collapses on the phone
-    # domain (mean disparity 0.44x in 30 iterations at r = 1.5), with D's weights fixed it does
-    # not (0.98x); make demo: best.pt 3-px error -25.7% against -12.3% as printed
+    # domain (mean disparity 0.68x in 30 iterations at r = 1.5, the shipped model), with D's
+    # weights fixed it does not (1.07x, EPE 1.84 -> 1.51); make demo on the previous model:
+    # best.pt 3-px error -25.7% against -12.3% as printed
     teacher_every: int = field(default=60, metadata={
         "help": "iterations between refreshes of the weights that compute the zoomed pseudo "
                 "ground truth D (eq. 1): 1 is Algorithm 1 as printed (D from the current "
@@ -112,8 +113,7 @@ class ZoleConfig:
         "choices": PSEUDO_LEVELS,
         "help": "zoomed: D as eq. (1) gives it; unzoomed: D multiplied, per pair, by mean(S) / "
                 "mean(D) of the same weights at r = 1, so that D keeps what the zoom resolves "
-                "but not the level it shifts (a zoom that biases D low compounds at every refresh "
-                "of D's weights)"})
+                "but not the level it shifts (an option; docs/RESULTS.md measures it)"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

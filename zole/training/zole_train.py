@@ -234,10 +234,11 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
 
     ``level`` "zoomed": eq. (1) as printed. "unzoomed": each pair's D multiplied by
     mean(S(P)) / mean(D), S(P) the same weights' prediction at r = 1, so that D keeps the
-    zoom's finer structure but not a shift of its level: on the embedded phone domain the
-    network predicts less disparity the more the pair is enlarged (mean prediction / truth
-    0.88 at r = 1, 0.84 at 4/3), so eq. (1)'s D is low, and each refresh of D's weights
-    starts from a model that D has pulled lower (docs/RESULTS.md measures that ratchet).
+    zoom's finer structure but not a shift of its level. The reason to try it: on the embedded
+    phone domain the 18.2k-iteration model predicted less disparity the more the pair was
+    enlarged (mean prediction / truth 0.88 at r = 1, 0.84 at 4/3). Measured (docs/RESULTS.md,
+    "What moves the phone figures"): it slows the fall of the phone level over a run but does
+    not stop it, because D was not what lowered it (D / S 0.98-1.03 during training).
     """
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
