@@ -26,9 +26,12 @@ onnxruntime's per-operator profile (SessionOptions.enable_profiling) of both int
                                               [--checkpoint CKPT] [--real-pairs DIR]
                                               [--skip-accuracy] [--skip-pytorch]
     .venv/bin/python benchmarks/bench_onnx.py --int8-study [--checkpoint CKPT]
+    .venv/bin/python benchmarks/bench_onnx.py --range-study [--range-size 640]
 
 ``--int8-study``: the calibration methods compared and the per-layer sensitivity sweep of
-``zole.onnx.quantize`` (about 20 minutes on one core), the measurements its defaults come from.
+``zole.onnx.quantize`` (about 20 minutes on one core), the measurements its defaults come
+from. ``--range-study`` (about 8 minutes): what a calibration covers, int8 calibrated on phone
+or source pairs and on phone pairs of two sizes, each tested on the splits of the others.
 """
 from __future__ import annotations
 
@@ -289,6 +292,50 @@ def float_rows(args, folder, rng) -> List[str]:
     return rows
 
 
+def range_study(args, folder) -> List[str]:
+    """What a calibration covers: the int8 ranges of the flow-carrying layers (the decoder's
+    flows and the features that carry them) scale with the disparities, so a model calibrated
+    on one range of disparities clips larger ones. EPE change of int8 against float32 (the
+    default recipe, ``DEFAULT_CALIBRATION_PAIRS`` calibration pairs), calibrated on each data
+    and tested on each split:
+
+    - the source test split, calibrated on phone pairs (the default) or on source pairs;
+    - the phone test split at 320² (the embedded size) and at ``--range-size`` (default 640²,
+      twice the disparities), calibrated on phone pairs of either size."""
+    from zole.data import PhoneStereo
+    from zole.data.factory import make_dataset
+    from zole.onnx.quantize import (DEFAULT_CALIBRATION, DEFAULT_CALIBRATION_PAIRS,
+                                    CalibrationReader, calibrate, int8_accuracy,
+                                    quantize_with_ranges)
+    model = load_checkpoint(args.checkpoint)
+    float_model = export_onnx(model, Path(folder) / "float.onnx")
+    folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
+    pairs, big = DEFAULT_CALIBRATION_PAIRS, args.range_size
+    calibrations = {
+        "phone 320²": PhoneStereo("train", num_pairs=pairs),
+        f"phone {big}²": PhoneStereo("train", num_pairs=pairs, height=big, width=big),
+        "source 320²": make_dataset("synthetic", "train", num_pairs=pairs)}
+    models = {}
+    for name, data in calibrations.items():
+        ranges = calibrate(folded, reader=CalibrationReader(data))
+        models[name] = quantize_with_ranges(folded, Path(folder) / f"{len(models)}.onnx", ranges)
+    tests = (("source test, 320²", "synthetic", (320, 320), None, ("phone 320²", "source 320²")),
+             ("phone test, 320²", "phone", (320, 320), None, ("phone 320²", f"phone {big}²")),
+             (f"phone test, {big}²", "phone", (big, big), args.range_pairs,
+              ("phone 320²", f"phone {big}²")))
+    lines = [f"{DEFAULT_CALIBRATION} on {pairs} pairs of each calibration data; EPE change of "
+             "int8 against float32", "",
+             "| test split | float32 EPE | calibrated on | EPE change |", "|---|---:|---|---:|"]
+    for title, kind, size, count, names in tests:
+        result = int8_accuracy({"float32": float_model, **{name: models[name] for name in names}},
+                               kind, "test", None, count, size=size)
+        base = result["float32"]["epe"]
+        for name in names:
+            lines.append(f"| {title}, {int(result[name]['pairs'])} pairs | {base:.3f} | {name} | "
+                         f"{result[name]['epe'] - base:+.3f} px |")
+    return lines
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[768, 1024])
@@ -307,6 +354,13 @@ def main():
                         help="--int8-study: PhoneStereo('val') pairs the methods are compared on")
     parser.add_argument("--int8-study", action="store_true",
                         help="print the calibration comparison and the sensitivity sweep only")
+    parser.add_argument("--range-study", action="store_true",
+                        help="print what a calibration covers only: int8 calibrated on phone "
+                             "or source pairs, and on phone pairs of two sizes")
+    parser.add_argument("--range-size", type=int, default=640,
+                        help="--range-study: the larger phone size (default 640)")
+    parser.add_argument("--range-pairs", type=int, default=24,
+                        help="--range-study: phone test pairs at --range-size (default 24)")
     args = parser.parse_args()
 
     torch.set_num_threads(1)
@@ -315,10 +369,11 @@ def main():
           f"stated, CPU time, medians of {args.repeats} interleaved calls; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at the start\n")
     rng = np.random.default_rng(0)
-    if args.int8_study:
-        with tempfile.TemporaryDirectory(prefix="bench_onnx_") as folder:
-            print("\n".join(int8_study(args, folder)))
-        return
+    for flag, study in ((args.int8_study, int8_study), (args.range_study, range_study)):
+        if flag:
+            with tempfile.TemporaryDirectory(prefix="bench_onnx_") as folder:
+                print("\n".join(study(args, folder)))
+            return
     with tempfile.TemporaryDirectory(prefix="bench_onnx_") as folder:
         int8, profiles = int8_rows(args, folder, rng)
         rows = (["| figure | measured | goal |", "|---|---|---|"] + int8

@@ -1,13 +1,17 @@
 """Export a DispNetC/DispNetS checkpoint to ONNX for onnxruntime and phones.
 
     export_onnx.py [--checkpoint CKPT] --output M.onnx [--raw] [--opset 18]
-                   [--height H --width W] [--quantize int8 [--calibration-pairs 32]]
+                   [--height H --width W]
+                   [--quantize int8 [--calibration-pairs 32] [--calibration-dir DIR]]
 
 Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W x 3 BGR, any
 size; output ``disparity``: float32 N x H x W, positive, at the input size; see
 ``zole.onnx_runtime``). ``--raw``: the bare network. ``--quantize int8``: static QDQ int8 for
-phones (convolutions and correlation), calibrated on PhoneStereo("train") pairs by the recipe
-of ``zole.onnx.quantize`` (99.9th-percentile ranges; docs/int8.md). All logic is in
+phones (convolutions and correlation), calibrated by the recipe of ``zole.onnx.quantize``
+(99.9th-percentile ranges; docs/int8.md) on ``--calibration-dir``, a folder of your own camera's
+pairs (``left/`` + ``right/``, or ``NAME_L`` / ``NAME_R``) at the size the model will run at,
+or else on PhoneStereo("train") pairs (at ``--height`` x ``--width`` when given): the int8 ranges of the flow-carrying layers follow the
+disparities, so a model calibrated on small disparities clips larger ones. All logic is in
 ``zole.checkpoint.export_checkpoint`` and ``zole.onnx.export``; the output is checked
 (writable, not the checkpoint) before the export starts, and its folder made. User errors end in
 one line on stderr and exit code 2.
@@ -39,8 +43,14 @@ def main(argv) -> int:
     parser.add_argument("--quantize", choices=QUANTIZATIONS, default=None,
                         help="static int8 QDQ quantisation (zole.onnx.quantize)")
     parser.add_argument("--calibration-pairs", type=int, default=DEFAULT_CALIBRATION_PAIRS,
-                        help="PhoneStereo('train') pairs to calibrate int8 ranges on "
-                             f"(default {DEFAULT_CALIBRATION_PAIRS})")
+                        help="PhoneStereo('train') pairs to calibrate int8 ranges on, at "
+                             "--height x --width for a static export, else 320 x 320 "
+                             f"(default {DEFAULT_CALIBRATION_PAIRS}), or the first of "
+                             "--calibration-dir")
+    parser.add_argument("--calibration-dir", default=None,
+                        help="calibrate int8 on this folder of your own pairs (left/ + right/, "
+                             "or NAME_L / NAME_R images), at the size the model will run at "
+                             "(default: PhoneStereo('train') pairs)")
     args = parser.parse_args(argv)
     if (args.height is None) != (args.width is None):
         raise UserError("give both --height and --width for a static-shape export, or neither")
@@ -50,12 +60,18 @@ def main(argv) -> int:
                         f"takes images of at least {MIN_INPUT_SIZE} px per side")
     if args.calibration_pairs < 1:
         raise UserError(f"--calibration-pairs must be >= 1, got {args.calibration_pairs}")
+    if args.calibration_dir is not None:
+        if args.quantize is None:
+            raise UserError("--calibration-dir calibrates an int8 export; add --quantize int8")
+        if not os.path.isdir(args.calibration_dir):
+            raise UserError(f"--calibration-dir {args.calibration_dir}: no such folder")
     check_writable_output(args.output, "--output")
     refuse_overwriting_inputs([("--output", args.output)], [("--checkpoint", args.checkpoint)])
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     written = export_checkpoint(args.output, args.checkpoint, raw=args.raw, opset=args.opset,
                                 size=size, quantize=args.quantize,
-                                calibration_pairs=args.calibration_pairs)
+                                calibration_pairs=args.calibration_pairs,
+                                calibration_dir=args.calibration_dir)
     print(f"wrote {written}")
     return 0
 

@@ -219,11 +219,14 @@ def load_checkpoint(path=None, map_location="cpu",
 
 def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optional[int] = None,
                       size: Optional[Tuple[int, int]] = None, quantize: Optional[str] = None,
-                      calibration_pairs: Optional[int] = None) -> Path:
+                      calibration_pairs: Optional[int] = None, calibration_dir=None) -> Path:
     """``tools/export_onnx.py``: the checkpoint (default ``DEFAULT_CHECKPOINT``, any format of
     ``FORMATS``) exported to ``output`` by ``zole.onnx.export.export_onnx`` (``opset`` None:
-    its ``DEFAULT_OPSET``); ``quantize="int8"`` adds static QDQ quantisation calibrated on
-    ``calibration_pairs`` PhoneStereo("train") pairs (None: ``DEFAULT_CALIBRATION_PAIRS``)."""
+    its ``DEFAULT_OPSET``); ``quantize="int8"`` adds static QDQ quantisation calibrated on the
+    first ``calibration_pairs`` pairs (None: ``DEFAULT_CALIBRATION_PAIRS``) of the folder
+    ``calibration_dir`` (``zole.data.PhoneFolder`` layouts), or of PhoneStereo("train") when
+    it is None, rendered at ``size`` for a static-shape export (the int8 ranges of the
+    flow-carrying layers follow the disparities, which grow with the image: docs/int8.md)."""
     from zole.onnx.export import (DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET, QUANTIZATION_NONE,
                                   export_onnx)
 
@@ -244,6 +247,8 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optiona
     provenance = {**provenance, "exported_from": Path(checkpoint).name}
     if quantize in (None, QUANTIZATION_NONE):
         return export_onnx(model, output, raw=raw, opset=opset, size=size, metadata=provenance)
+    if calibration_dir is not None and not Path(calibration_dir).is_dir():
+        raise FileNotFoundError(f"calibration folder not found: {calibration_dir}")
     if raw:
         raise ValueError("int8 quantisation takes the deploy pipeline (its preprocessing and "
                          "resizing stay float); drop --raw")
@@ -254,4 +259,7 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optiona
         float_model = export_onnx(model, Path(folder) / "float32.onnx", opset=opset, size=size,
                                   metadata=provenance, fold_weights=True)
         return quantize_int8(float_model, output, calibration_pairs=(
-            DEFAULT_CALIBRATION_PAIRS if calibration_pairs is None else calibration_pairs))
+            DEFAULT_CALIBRATION_PAIRS if calibration_pairs is None else calibration_pairs),
+            calibration_dir=calibration_dir,
+            **({} if size is None or calibration_dir is not None
+               else {"height": size[0], "width": size[1]}))

@@ -14,8 +14,9 @@ from zole.models import build_model
 from zole.onnx.export import export_onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from zole.data import PhoneStereo
 from zole.onnx.quantize import (DEFAULT_CALIBRATION, DEFAULT_FLOAT_LAYERS, QUANTIZED_OPS,
-                                calibrate, int8_accuracy, integer_data_movement,
+                                calibrate, calibration_reader, int8_accuracy, integer_data_movement,
                                 quantizable_layers, quantize_int8, quantize_with_ranges,
                                 sensitivity_sweep)
 from zole.onnx_runtime import META_ARCH, META_QUANTIZATION, StereoSession, session_options
@@ -47,7 +48,7 @@ def test_int8_model_is_standard_qdq_close_to_float(models):
     props = {prop.key: prop.value for prop in proto.metadata_props}
     recipe = json.loads(props[META_QUANTIZATION])
     assert recipe["quantized_ops"] == list(QUANTIZED_OPS)
-    assert f"{DEFAULT_CALIBRATION} on 2 PhoneStereo" in recipe["calibration"]
+    assert recipe["calibration"] == f"{DEFAULT_CALIBRATION} on 2 PhoneStereo('train') pairs of 64x96"
     assert props[META_ARCH] == "DispNetC"
     # The preprocessing, the resizes and predict_flow1 stay float32: no int8 tensor is made
     # inside them (a QuantizeLinear of one of their tensors read back in them).
@@ -200,8 +201,51 @@ def test_export_tool_path_and_evaluation(tmp_path, models):
         export_checkpoint(tmp_path / "q.onnx", tmp_path / "m.pt", raw=True, quantize="int8")
     with pytest.raises(ValueError, match="int8 quantisation takes the deploy pipeline"):
         quantize_int8(export_onnx(model, tmp_path / "raw.onnx", raw=True), tmp_path / "q.onnx")
+    # a static-shape export calibrates on PhoneStereo pairs of its own size
+    static = export_checkpoint(tmp_path / "s.onnx", tmp_path / "m.pt", size=(64, 128),
+                               quantize="int8", calibration_pairs=1)
+    recipe = json.loads({p.key: p.value for p in onnx.load(str(static)).metadata_props}
+                        [META_QUANTIZATION])
+    assert recipe["calibration"].endswith("on 1 PhoneStereo('train') pairs of 64x128")
     result = int8_accuracy({"float32": float_model, "int8": int8_model}, "phone", "test",
                            num_pairs=2, size=(64, 96))
     assert result["float32"]["pairs"] == result["int8"]["pairs"] == 2
     assert np.isfinite(result["float32"]["epe"]) and np.isfinite(result["int8"]["epe"])
     assert result["float32"]["epe"] != result["int8"]["epe"]
+
+
+def test_calibration_from_a_folder_of_pairs(models, tmp_path):
+    """--calibration-dir: a folder of the user's pairs feeds the calibrator exactly the pairs
+    PhoneStereo would (the same ranges from the same pairs written to disk), its first
+    calibration_pairs only, and the recipe names the folder."""
+    _, float_model, _ = models
+    folder = tmp_path / "my_camera"
+    for side in ("left", "right"):
+        (folder / side).mkdir(parents=True)
+    phone = PhoneStereo("train", num_pairs=3, **PHONE_SIZE)
+    for index in range(3):
+        for side in ("left", "right"):
+            assert cv2.imwrite(str(folder / side / f"pair{index}.png"), phone[index][side])
+    reader = calibration_reader(2, folder)
+    assert reader.count == 2
+    fed = []
+    while (batch := reader.get_next()) is not None:
+        fed.append(batch)
+    assert len(fed) == 2 and fed[0]["left"].shape == (1, 64, 96, 3)
+    assert np.array_equal(fed[1]["right"][0], phone[1]["right"])
+    from_folder = calibrate(float_model, "minmax", reader=calibration_reader(2, folder))
+    from_phone = calibrate(float_model, "minmax", 2, **PHONE_SIZE)
+    assert from_folder.keys() == from_phone.keys()
+    for name in from_phone.keys():
+        assert np.allclose(from_folder[name].range_value, from_phone[name].range_value), name
+    int8 = quantize_int8(float_model, tmp_path / "q.onnx", calibration_pairs=5,
+                         calibration_dir=folder)
+    recipe = json.loads({p.key: p.value for p in onnx.load(str(int8)).metadata_props}
+                        [META_QUANTIZATION])
+    assert recipe["calibration"] == f"{DEFAULT_CALIBRATION} on 3 pairs of my_camera/"
+    (tmp_path / "empty" / "left").mkdir(parents=True)
+    (tmp_path / "empty" / "right").mkdir()
+    with pytest.raises(FileNotFoundError, match="no stereo pairs found"):
+        calibration_reader(2, tmp_path / "empty")
+    with pytest.raises(ValueError, match="do not apply to a calibration folder"):
+        calibration_reader(2, folder, height=64)

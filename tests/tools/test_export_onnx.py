@@ -57,6 +57,14 @@ def test_user_errors_in_process(main, checkpoint, tmp_path, capsys, monkeypatch)
           "--height", "50", "--width", "70"], "takes images of at least 64 px per side"),
         (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"),
           "--quantize", "int8", "--calibration-pairs", "0"], "--calibration-pairs must be >= 1"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"),
+          "--calibration-dir", str(tmp_path)], "add --quantize int8"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"),
+          "--quantize", "int8", "--calibration-dir", str(tmp_path / "nowhere")],
+         "no such folder"),
+        (["--checkpoint", str(checkpoint), "--output", str(tmp_path / "a.onnx"),
+          "--quantize", "int8", "--calibration-dir", str(tmp_path / "no_pairs")],
+         "no stereo pairs found"),
         (["--checkpoint", str(checkpoint), "--output", str(tmp_path)],
          f"--output {tmp_path} is a folder; give a file name"),
         (["--checkpoint", str(checkpoint), "--output", str(checkpoint / "a.onnx")],
@@ -64,6 +72,8 @@ def test_user_errors_in_process(main, checkpoint, tmp_path, capsys, monkeypatch)
         (["--checkpoint", str(checkpoint), "--output", str(checkpoint)],
          f"--output {checkpoint} is --checkpoint {checkpoint}: the output would overwrite"),
     ]
+    for side in ("left", "right"):
+        (tmp_path / "no_pairs" / side).mkdir(parents=True)
     before = checkpoint.read_bytes()
     for argv, message in cases:
         with pytest.raises(SystemExit) as exit_info:

@@ -6,7 +6,8 @@ domain.
 quantise per output channel, ``zole.onnx.optimize``) in two steps:
 
 1. ``calibrate``: the activation ranges over ``calibration_pairs`` target-domain pairs
-   (``PhoneStereo("train")``, ``PhoneCalibrationReader``) by ``DEFAULT_CALIBRATION``, chosen by
+   (``calibration_reader``: the user's own pairs from ``calibration_dir``, at the size the
+   model will run at, or ``PhoneStereo("train")``) by ``DEFAULT_CALIBRATION``, chosen by
    measurement (``docs/int8.md``): MinMax ranges are set by a few outlying activations; the
    99.9th percentile of each activation's histogram keeps the step small where the values
    are (the 99.5th already clips too much).
@@ -47,7 +48,7 @@ from onnxruntime.quantization.calibrate import TensorsData
 from onnxruntime.quantization.qdq_quantizer import QDQQuantizer
 from onnxruntime.quantization.quant_utils import load_model_with_shape_infer
 
-from zole.data import InMemoryCache, PhoneStereo
+from zole.data import InMemoryCache, PhoneFolder, PhoneStereo
 from zole.data.factory import evaluation_data
 from zole.io import atomic_write
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS
@@ -56,7 +57,8 @@ from zole.onnx_runtime import (DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH, META_QUA
                                RAW_OUTPUT, StereoSession)
 
 __all__ = ["DEFAULT_CALIBRATION_PAIRS", "QUANTIZED_OPS", "CALIBRATION_METHODS",
-           "DEFAULT_CALIBRATION", "DEFAULT_FLOAT_LAYERS", "PhoneCalibrationReader",
+           "DEFAULT_CALIBRATION", "DEFAULT_FLOAT_LAYERS", "CalibrationReader",
+           "PhoneCalibrationReader", "calibration_reader",
            "float_nodes", "quantizable_layers", "integer_data_movement", "calibrate",
            "quantize_with_ranges", "quantize_int8", "int8_accuracy", "sensitivity_sweep"]
 
@@ -78,24 +80,62 @@ DEFAULT_CALIBRATION = "percentile:99.9"
 DEFAULT_FLOAT_LAYERS: Sequence[str] = ("Convolution4",)
 
 
-class PhoneCalibrationReader(CalibrationDataReader):
-    """Feeds ``num_pairs`` PhoneStereo("train") pairs (uint8 1 x H x W x 3) to the calibrator."""
+class CalibrationReader(CalibrationDataReader):
+    """Feeds the first ``num_pairs`` pairs of ``dataset`` (samples with uint8 H x W x 3
+    ``left`` / ``right``, any ``zole.data`` dataset) to the calibrator, 1 x H x W x 3 each,
+    at the size they have: calibrate on pairs of the size the model will run at, since the
+    flow-carrying activations scale with the disparities (``docs/int8.md``)."""
+
+    def __init__(self, dataset, num_pairs: Optional[int] = None):
+        if num_pairs is not None and (isinstance(num_pairs, bool) or not isinstance(num_pairs, int)
+                                      or num_pairs < 1):
+            raise ValueError(f"calibration needs at least 1 pair, got {num_pairs!r}")
+        if len(dataset) == 0:
+            raise ValueError("calibration needs at least 1 pair; the calibration data is empty")
+        self.dataset = dataset
+        self.count = len(dataset) if num_pairs is None else min(num_pairs, len(dataset))
+        self.index = 0
+
+    def get_next(self) -> Optional[Dict[str, np.ndarray]]:
+        if self.index >= self.count:
+            return None
+        sample = self.dataset[self.index]
+        self.index += 1
+        return {DEPLOY_INPUTS[0]: np.ascontiguousarray(sample["left"])[None],
+                DEPLOY_INPUTS[1]: np.ascontiguousarray(sample["right"])[None]}
+
+    def rewind(self) -> None:
+        self.index = 0
+
+
+class PhoneCalibrationReader(CalibrationReader):
+    """``num_pairs`` PhoneStereo("train") pairs (the default calibration data)."""
 
     def __init__(self, num_pairs: int = DEFAULT_CALIBRATION_PAIRS, **phone_options):
         if isinstance(num_pairs, bool) or not isinstance(num_pairs, int) or num_pairs < 1:
             raise ValueError(f"calibration needs at least 1 pair, got {num_pairs!r}")
-        self.dataset = PhoneStereo("train", num_pairs=num_pairs, **phone_options)
-        self.index = 0
+        super().__init__(PhoneStereo("train", num_pairs=num_pairs, **phone_options), num_pairs)
 
-    def get_next(self) -> Optional[Dict[str, np.ndarray]]:
-        if self.index >= len(self.dataset):
-            return None
-        sample = self.dataset[self.index]
-        self.index += 1
-        return {DEPLOY_INPUTS[0]: sample["left"][None], DEPLOY_INPUTS[1]: sample["right"][None]}
 
-    def rewind(self) -> None:
-        self.index = 0
+def calibration_reader(calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS,
+                       calibration_dir=None, **phone_options) -> CalibrationReader:
+    """The calibration data: the first ``calibration_pairs`` pairs of the folder
+    ``calibration_dir`` (``zole.data.PhoneFolder`` layouts: ``left/`` + ``right/``, or
+    ``NAME_L`` / ``NAME_R``; a user's own camera pairs, at the size they will be run at), or
+    PhoneStereo("train") pairs when it is None."""
+    if calibration_dir is None:
+        return PhoneCalibrationReader(calibration_pairs, **phone_options)
+    if phone_options:
+        raise ValueError(f"PhoneStereo options {sorted(phone_options)} do not apply to a "
+                         "calibration folder")
+    return CalibrationReader(PhoneFolder(calibration_dir), calibration_pairs)
+
+
+def _calibration_label(reader: CalibrationReader, calibration_dir) -> str:
+    if calibration_dir is not None:
+        return f"{reader.count} pairs of {Path(calibration_dir).name}/"
+    scenes = reader.dataset._scenes
+    return f"{reader.count} PhoneStereo('train') pairs of {scenes.height}x{scenes.width}"
 
 
 def _metadata(model: onnx.ModelProto) -> Dict[str, str]:
@@ -212,15 +252,18 @@ def _method(method: str):
 
 def calibrate(float_model, method: str = DEFAULT_CALIBRATION,
               calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS, op_types=QUANTIZED_OPS,
-              **phone_options) -> TensorsData:
-    """The activation ranges of ``float_model`` (a deploy export) over ``calibration_pairs``
-    PhoneStereo("train") pairs, by ``method`` (a key of ``CALIBRATION_METHODS``, or
-    ``percentile:P``): what ``quantize_static`` computes before it quantises, kept so that one
-    calibration serves many quantisations (the calibration study and the sensitivity sweep)."""
+              reader: Optional[CalibrationReader] = None, **phone_options) -> TensorsData:
+    """The activation ranges of ``float_model`` (a deploy export) over the pairs of ``reader``
+    (default: ``calibration_pairs`` PhoneStereo("train") pairs), by ``method`` (a key of
+    ``CALIBRATION_METHODS``, or ``percentile:P``): what ``quantize_static`` computes before it
+    quantises, kept so that one calibration serves many quantisations (the calibration study
+    and the sensitivity sweep)."""
     calibration_method, options = _method(method)
     float_model = Path(float_model)
     _check_deploy(float_model, onnx.load(str(float_model), load_external_data=False))
-    reader = PhoneCalibrationReader(calibration_pairs, **phone_options)
+    if reader is None:
+        reader = PhoneCalibrationReader(calibration_pairs, **phone_options)
+    reader.rewind()
     with tempfile.TemporaryDirectory(prefix="zole_calibrate_") as folder:
         calibrator = create_calibrator(float_model, list(op_types),
                                        augmented_model_path=str(Path(folder) / "augmented.onnx"),
@@ -273,12 +316,16 @@ def quantize_with_ranges(float_model, output, ranges: TensorsData,
 
 def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS,
                   op_types=QUANTIZED_OPS, method: str = DEFAULT_CALIBRATION,
-                  float_layers: Iterable[str] = DEFAULT_FLOAT_LAYERS, **phone_options) -> Path:
+                  float_layers: Iterable[str] = DEFAULT_FLOAT_LAYERS, calibration_dir=None,
+                  **phone_options) -> Path:
     """``calibrate`` then ``quantize_with_ranges``: the int8 QDQ model of the float deploy
-    model ``float_model`` (the recipe of the module docstring)."""
-    ranges = calibrate(float_model, method, calibration_pairs, op_types, **phone_options)
+    model ``float_model`` (the recipe of the module docstring), calibrated on
+    ``calibration_reader(calibration_pairs, calibration_dir)``: a folder of the user's own
+    pairs, or PhoneStereo("train")."""
+    reader = calibration_reader(calibration_pairs, calibration_dir, **phone_options)
+    ranges = calibrate(float_model, method, op_types=op_types, reader=reader)
     return quantize_with_ranges(float_model, output, ranges, float_layers, op_types, recipe={
-        "calibration": f"{method} on {calibration_pairs} PhoneStereo('train') pairs"})
+        "calibration": f"{method} on {_calibration_label(reader, calibration_dir)}"})
 
 
 def int8_accuracy(models: Mapping[str, object], kind: str = "phone", split: str = "test",
