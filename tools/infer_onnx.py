@@ -15,7 +15,8 @@ Images must be at least 64 px per side (``zole.io.MIN_INPUT_SIZE``); in a folder
 with one name (``a.png``, ``a.PNG``) are refused. Outputs are checked before the first pair
 runs: they must be writable, must not be an input (file or folder) and must not collide.
 Needs onnxruntime, numpy and OpenCV only (``pip install zole``; tqdm for the progress bar, if
-installed). User errors end in one line on stderr and exit code 2.
+installed). An int8 model warns once when the pairs are much wider than the pairs it was
+calibrated on. User errors end in one line on stderr and exit code 2.
 """
 import argparse
 import math
@@ -34,6 +35,11 @@ try:
     from tqdm import tqdm
 except ImportError:  # the bar is a convenience; inference runs without it
     tqdm = None
+
+# An int8 model warns (once) on pairs more than this many times as wide as its calibration
+# pairs: its flow-carrying ranges clip their disparities (docs/int8.md: calibrated at 320 px,
+# the EPE change at 640 px is +1.2 px).
+WIDER = 1.25
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -141,8 +147,15 @@ def main(argv) -> int:
     bar = tqdm(total=len(jobs), unit="pair", file=sys.stderr) if folder_mode and tqdm else None
     say = bar.write if bar is not None else print
     latencies = []
+    calibrated, warned = session.calibration_size, False
     for name, left_path, right_path, output, picture in jobs:
         left, right = read_pair(left_path, right_path)
+        if calibrated is not None and not warned and left.shape[1] > WIDER * calibrated[1]:
+            warned = True
+            say(f"warning: this int8 model was calibrated on pairs {calibrated[1]} px wide; "
+                  f"{left.shape[1]} px wide pairs have larger disparities than its int8 ranges "
+                  "cover (re-export with --calibration-dir of such pairs, or use the float32 "
+                  "model)", file=sys.stderr)
         start = time.perf_counter()
         try:
             disparity = session.predict(left, right, zoom=args.zoom)

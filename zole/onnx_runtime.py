@@ -52,7 +52,7 @@ from zole.zoom import rescaled, seen_size
 __all__ = [
     "DEPLOY_INPUTS", "DEPLOY_OUTPUT", "RAW_INPUTS", "RAW_OUTPUT", "GRAPH_DEPLOY", "GRAPH_RAW",
     "META_GRAPH", "META_ARCH", "META_WIDTH", "META_MEAN", "META_PROVENANCE", "META_LAYOUT",
-    "META_QUANTIZATION", "DEPLOY_LAYOUT", "RAW_LAYOUT", "KITTI_DISPARITY_SCALE",
+    "META_QUANTIZATION", "CALIBRATION_SIZE", "DEPLOY_LAYOUT", "RAW_LAYOUT", "KITTI_DISPARITY_SCALE",
     "OnnxModelError", "StereoSession", "session_options", "read_image", "read_pair",
     "find_pairs", "write_disparity", "write_pfm", "write_kitti_png", "colorize_disparity",
     "write_colorized", "DISPARITY_WRITERS", "IMAGE_SUFFIXES", "MIN_INPUT_SIZE",
@@ -71,6 +71,9 @@ META_MEAN = "zole.mean"
 META_PROVENANCE = "zole.provenance"
 META_LAYOUT = "zole.layout"
 META_QUANTIZATION = "zole.quantization"
+# The key of the zole.quantization recipe (JSON) that holds [H, W] of the largest calibration
+# pair: an int8 model's ranges cover the disparities of pairs of about that size.
+CALIBRATION_SIZE = "calibration_size"
 
 DEPLOY_LAYOUT = ("inputs left, right: uint8 N x H x W x 3 BGR (cv2.imread); output disparity: "
                  "float32 N x H x W, positive left-view disparity in input pixels")
@@ -243,6 +246,16 @@ class StereoSession:
     def end_profiling(self) -> str:
         """Stop profiling; the path of onnxruntime's JSON profile."""
         return self.session.end_profiling()
+
+    @property
+    def calibration_size(self) -> Optional[Tuple[int, int]]:
+        """(H, W) of the largest pair an int8 model was calibrated on (None: a float model, or
+        one quantised before the size was recorded)."""
+        try:
+            size = json.loads(self.metadata[META_QUANTIZATION])[CALIBRATION_SIZE]
+            return int(size[0]), int(size[1])
+        except (KeyError, TypeError, ValueError, IndexError):
+            return None
 
     def config(self) -> Dict[str, object]:
         """arch, width, mean and provenance from the model's metadata_props (missing: absent)."""

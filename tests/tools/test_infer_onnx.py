@@ -243,3 +243,32 @@ def test_folder_user_errors(setup, main, capsys, views, case, message):
     expected = message.format(tmp=tmp)
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], lines
     assert _digest(tmp) == before and not (tmp / "OUT").exists()
+
+
+def test_int8_model_warns_on_pairs_wider_than_its_calibration(setup, main, capsys, tmp_path):
+    """An int8 model records the size of its calibration pairs; on pairs much wider than those
+    (larger disparities than its ranges cover) the tool warns once and still runs."""
+    from zole.onnx.quantize import quantize_int8
+
+    folder, _, _, _ = setup
+    torch.manual_seed(0)
+    model = build_model("DispNetC", width=0.125).eval()
+    folded = export_onnx(model, tmp_path / "folded.onnx", fold_weights=True)
+    int8 = quantize_int8(folded, tmp_path / "int8.onnx", calibration_pairs=1, height=64,
+                         width=96)
+    assert StereoSession(int8).calibration_size == (64, 96)
+    assert StereoSession(folder / "deploy.onnx").calibration_size is None
+    for width, warned in ((96, False), (192, True)):
+        pairs = tmp_path / f"pairs{width}"
+        pairs.mkdir()
+        for index in range(2):
+            left, right = _pair(index, width=width)
+            cv2.imwrite(str(pairs / f"s{index}_L.png"), left)
+            cv2.imwrite(str(pairs / f"s{index}_R.png"), right)
+        code, err = _in_process(main, capsys, "--model", int8, "--pairs-dir", pairs,
+                                "--output-dir", tmp_path / f"out{width}")
+        assert code == 0 and len(list((tmp_path / f"out{width}").glob("*.pfm"))) == 2
+        warnings = [line for line in err if line.startswith("warning: ")]
+        assert len(warnings) == (1 if warned else 0), err
+        if warned:
+            assert "calibrated on pairs 96 px wide; 192 px wide" in warnings[0]

@@ -37,7 +37,7 @@ import io
 import json
 import tempfile
 from pathlib import Path
-from typing import Dict, Iterable, List, Mapping, Optional, Sequence
+from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import onnx
@@ -53,8 +53,8 @@ from zole.data.factory import evaluation_data
 from zole.io import atomic_write
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS
 from zole.onnx.pipeline import DEPLOY_NODE_PREFIX
-from zole.onnx_runtime import (DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH, META_QUANTIZATION,
-                               RAW_OUTPUT, StereoSession)
+from zole.onnx_runtime import (CALIBRATION_SIZE, DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH,
+                               META_QUANTIZATION, RAW_OUTPUT, StereoSession)
 
 __all__ = ["DEFAULT_CALIBRATION_PAIRS", "QUANTIZED_OPS", "CALIBRATION_METHODS",
            "DEFAULT_CALIBRATION", "DEFAULT_FLOAT_LAYERS", "CalibrationReader",
@@ -95,12 +95,16 @@ class CalibrationReader(CalibrationDataReader):
         self.dataset = dataset
         self.count = len(dataset) if num_pairs is None else min(num_pairs, len(dataset))
         self.index = 0
+        self.largest: Optional[Tuple[int, int]] = None  # (H, W) of the largest pair fed
 
     def get_next(self) -> Optional[Dict[str, np.ndarray]]:
         if self.index >= self.count:
             return None
         sample = self.dataset[self.index]
         self.index += 1
+        size = tuple(int(n) for n in sample["left"].shape[:2])
+        if self.largest is None or size[0] * size[1] > self.largest[0] * self.largest[1]:
+            self.largest = size
         return {DEPLOY_INPUTS[0]: np.ascontiguousarray(sample["left"])[None],
                 DEPLOY_INPUTS[1]: np.ascontiguousarray(sample["right"])[None]}
 
@@ -325,7 +329,8 @@ def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRAT
     reader = calibration_reader(calibration_pairs, calibration_dir, **phone_options)
     ranges = calibrate(float_model, method, op_types=op_types, reader=reader)
     return quantize_with_ranges(float_model, output, ranges, float_layers, op_types, recipe={
-        "calibration": f"{method} on {_calibration_label(reader, calibration_dir)}"})
+        "calibration": f"{method} on {_calibration_label(reader, calibration_dir)}",
+        CALIBRATION_SIZE: list(reader.largest)})
 
 
 def int8_accuracy(models: Mapping[str, object], kind: str = "phone", split: str = "test",
