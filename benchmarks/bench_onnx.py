@@ -207,8 +207,9 @@ def int8_rows(args, folder, rng) -> List[str]:
                                    root, args.eval_pairs)
             before, after = result["float32"]["epe"], result["int8"]["epe"]
             pairs = int(result["int8"]["pairs"])
+            goal = "<= 0.1 px" if kind == "phone" else "- (measured)"
             rows.append(f"| EPE change of int8, {title}, {pairs} pairs | {after - before:+.3f} px"
-                        f" ({before:.3f} -> {after:.3f}) | <= 0.1 px |")
+                        f" ({before:.3f} -> {after:.3f}) | {goal} |")
     return rows, profiles
 
 

@@ -91,7 +91,7 @@ def _target_counts(run, batches):
     """Target pairs in each of the first ``batches`` batches of the run's stream (roles only:
     no pair is rendered)."""
     train, shuffle, _ = zole_train._datasets(run)
-    stream = BatchStream(train, run.zole.batch_size, run.seed, shuffle=shuffle)
+    stream = BatchStream(train, run.zole.batch_size, zole_train._draw_seed(run), shuffle=shuffle)
     counts, current = [], None
     for iteration in range(batches):
         count = 0
@@ -113,6 +113,12 @@ def test_batch_mix_follows_the_target_fraction(tiny_checkpoint, tiny_args, tmp_p
     assert set(counts.tolist()) >= {0, 1, 2}  # per-batch counts vary, as in a shuffled list
     assert np.array_equal(_target_counts(_run(args()), 1000), counts)  # deterministic per seed
     assert not np.array_equal(_target_counts(_run(args("--seed", "1")), 1000), counts)
+    # --batch-seed varies the draws alone: the batches change, the pairs stay --seed's
+    assert not np.array_equal(_target_counts(_run(args("--batch-seed", "1")), 1000), counts)
+    assert np.array_equal(_target_counts(_run(args("--batch-seed", "0")), 1000), counts)
+    val = [zole_train._datasets(_run(args(*extra)))[2][0]["left"]
+           for extra in ((), ("--batch-seed", "1"), ("--seed", "1"))]
+    assert np.array_equal(val[0], val[1]) and not np.array_equal(val[0], val[2])
     half = _target_counts(_run(args("--target-fraction", "0.5")), 1000)
     assert half.mean() / 4 == pytest.approx(0.5, abs=0.01)
     listed = _target_counts(_run(args("--batch-mix", "list", "--num-target", "2")), 1000)

@@ -80,6 +80,7 @@ class ZoleRun(RunOptions):
     num_val: Optional[int] = field(default=None, metadata={"help": "validation pairs"})
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels"})
+    batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
     preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
 
@@ -153,12 +154,18 @@ def _warn(run: ZoleRun) -> None:
               f"(eq. 1), the opposite of the paper's zoom-in (1.5)", file=sys.stderr)
 
 
+def _draw_seed(run: ZoleRun) -> int:
+    """The seed of the training draws (crops, augmentation, batch mix and order)."""
+    return run.seed if run.batch_seed is None else run.batch_seed
+
+
 def _datasets(run: ZoleRun):
     """The training list of Algorithm 1 and the validation pairs."""
     cfg = run.zole
+    draws = _draw_seed(run)
     synthetic = make_dataset(run.synthetic, "train", run.synthetic_root, run.num_synthetic,
                              run.image_size, run.seed, domain="synthetic")
-    synthetic = RandomCrop(SyntheticAugment(InMemoryCache(synthetic), seed=run.seed), cfg.crop, seed=run.seed)
+    synthetic = RandomCrop(SyntheticAugment(InMemoryCache(synthetic), seed=draws), cfg.crop, seed=draws)
     if cfg.mode == "dispnetc-80":
         train, shuffle = synthetic, True
     else:
@@ -166,9 +173,9 @@ def _datasets(run: ZoleRun):
                               run.seed, domain="target", hide_ground_truth=True)
         if cfg.mode == "tonioni":
             target = ProxyDisparity(target, run.proxy_max_disparity)
-        target = RandomCrop(InMemoryCache(target), cfg.crop, seed=run.seed + 1)
+        target = RandomCrop(InMemoryCache(target), cfg.crop, seed=draws + 1)
         fraction = cfg.target_fraction if cfg.batch_mix == "fraction" else None
-        train, shuffle = MixedStereo(target, synthetic, seed=run.seed, target_fraction=fraction), False
+        train, shuffle = MixedStereo(target, synthetic, seed=draws, target_fraction=fraction), False
     val = make_dataset(run.val, "val", run.val_root, run.num_val, run.image_size, run.seed,
                        hide_ground_truth=True)
     return train, shuffle, InMemoryCache(val)
@@ -341,7 +348,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
         _warn(run)
     model = make_trainable(load_checkpoint(run.checkpoint, map_location=dist_info.device))
     train, shuffle, val = _datasets(run)
-    stream = BatchStream(train, cfg.batch_size, run.seed, shuffle=shuffle,
+    stream = BatchStream(train, cfg.batch_size, _draw_seed(run), shuffle=shuffle,
                          rank=dist_info.rank, world_size=dist_info.world_size)
     optimizer = build_optimizer(model, cfg.solver)
     mode = "Tonioni et al. 2017-style baseline" if cfg.mode == "tonioni" else "Zoom and Learn, Algorithm 1"
