@@ -74,10 +74,15 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
 # Entropy and the 99.5th .. 99.999th percentiles, the 99.9th lost the least EPE on 192
 # PhoneStereo("val") pairs (+0.12 px; MinMax +0.60 px on the test split, 99.5th +0.73 on val).
 DEFAULT_CALIBRATION = "percentile:99.9"
-# Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweep on
-# PhoneStereo("val") (``sensitivity_sweep``, docs/int8.md): Convolution4 (iconv4) is the one
-# layer whose int8 error costs much (0.185 px of 48 val pairs; every other layer <= 0.02 px).
-DEFAULT_FLOAT_LAYERS: Sequence[str] = ("Convolution4",)
+# Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
+# (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one
+# layer whose int8 error costs much (0.185 px of 48 val pairs; every other layer <= 0.02 px); on
+# the source domain, whose disparities reach 80 px, the flow path at 1/8 and 1/4 resolution
+# too (upsample_flow4to3 0.69 px, Convolution8 = iconv2 0.50, upsample_flow3to2 0.17): with the
+# four float32, the source split's int8 EPE change falls from +1.70 to +0.60 px (calibrated
+# there), the phone split's stays +0.04, and the speed is the same to 0.5%.
+DEFAULT_FLOAT_LAYERS: Sequence[str] = ("Convolution4", "Convolution8", "upsample_flow4to3",
+                                      "upsample_flow3to2")
 
 
 class CalibrationReader(CalibrationDataReader):
