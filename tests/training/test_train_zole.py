@@ -137,6 +137,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--zoom", "0"], "--zoom must be > 0, got 0.0"),
     (["--zoom", "-1.5"], "--zoom must be > 0"),
     (["--batch-size", "0"], "--batch-size must be >= 1"),
+    (["--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["--batch-seed", "-2"], "--batch-seed must be >= 0, got -2"),
     (["--device", "bogus"], "--device bogus: not a device"),
     (["--resume", "--overwrite"], "--resume and --overwrite"),
 ])

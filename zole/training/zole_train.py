@@ -118,7 +118,9 @@ def _check(run: ZoleRun) -> None:
                         f"got {cfg.graph_normalization!r}")
     for flag, value, least in (("--iterations", cfg.iterations, 1), ("--batch-size", cfg.batch_size, 1),
                                ("--teacher-every", cfg.teacher_every, 1),
-                               ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0)):
+                               ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0),
+                               ("--seed", run.seed, 0),
+                               ("--batch-seed", 0 if run.batch_seed is None else run.batch_seed, 0)):
         if value < least:
             raise UserError(f"{flag} must be >= {least}, got {value}")
     for flag, value in (("--num-target", run.num_target), ("--num-synthetic", run.num_synthetic),
