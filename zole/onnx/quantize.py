@@ -85,6 +85,11 @@ DEFAULT_FLOAT_LAYERS: Sequence[str] = ("Convolution4", "Convolution8", "upsample
                                       "upsample_flow3to2")
 
 
+def _check_pair_count(num_pairs) -> None:
+    if isinstance(num_pairs, bool) or not isinstance(num_pairs, int) or num_pairs < 1:
+        raise ValueError(f"calibration needs at least 1 pair, got {num_pairs!r}")
+
+
 class CalibrationReader(CalibrationDataReader):
     """Feeds the first ``num_pairs`` pairs of ``dataset`` (samples with uint8 H x W x 3
     ``left`` / ``right``, any ``zole.data`` dataset) to the calibrator, 1 x H x W x 3 each,
@@ -92,9 +97,8 @@ class CalibrationReader(CalibrationDataReader):
     flow-carrying activations scale with the disparities (``docs/int8.md``)."""
 
     def __init__(self, dataset, num_pairs: Optional[int] = None):
-        if num_pairs is not None and (isinstance(num_pairs, bool) or not isinstance(num_pairs, int)
-                                      or num_pairs < 1):
-            raise ValueError(f"calibration needs at least 1 pair, got {num_pairs!r}")
+        if num_pairs is not None:
+            _check_pair_count(num_pairs)
         if len(dataset) == 0:
             raise ValueError("calibration needs at least 1 pair; the calibration data is empty")
         self.dataset = dataset
@@ -121,8 +125,7 @@ class PhoneCalibrationReader(CalibrationReader):
     """``num_pairs`` PhoneStereo("train") pairs (the default calibration data)."""
 
     def __init__(self, num_pairs: int = DEFAULT_CALIBRATION_PAIRS, **phone_options):
-        if isinstance(num_pairs, bool) or not isinstance(num_pairs, int) or num_pairs < 1:
-            raise ValueError(f"calibration needs at least 1 pair, got {num_pairs!r}")
+        _check_pair_count(num_pairs)
         super().__init__(PhoneStereo("train", num_pairs=num_pairs, **phone_options), num_pairs)
 
 
@@ -141,10 +144,11 @@ def calibration_reader(calibration_pairs: int = DEFAULT_CALIBRATION_PAIRS,
 
 
 def _calibration_label(reader: CalibrationReader, calibration_dir) -> str:
+    """What the recipe says the model was calibrated on (after ``calibrate`` read ``reader``)."""
     if calibration_dir is not None:
         return f"{reader.count} pairs of {Path(calibration_dir).name}/"
-    scenes = reader.dataset._scenes
-    return f"{reader.count} PhoneStereo('train') pairs of {scenes.height}x{scenes.width}"
+    height, width = reader.largest  # PhoneStereo pairs are all of one size
+    return f"{reader.count} PhoneStereo('train') pairs of {height}x{width}"
 
 
 def _metadata(model: onnx.ModelProto) -> Dict[str, str]:
