@@ -114,6 +114,12 @@ class ZoleConfig:
         "help": "zoomed: D as eq. (1) gives it; unzoomed: D multiplied, per pair, by mean(S) / "
                 "mean(D) of the same weights at r = 1, so that D keeps what the zoom resolves "
                 "but not the level it shifts (an option; docs/RESULTS.md measures it)"})
+    pseudo_check: float = field(default=0.0, metadata={
+        "help": "left-right check of D in pixels: D is kept at a target pixel only where the "
+                "left view's D and the right view's D (eq. 1 on the mirrored, swapped pair) "
+                "agree within this many pixels, elsewhere that pixel has no L1 target; 0: off, "
+                "eq. (1) as published (measured on the embedded phone domain, docs/RESULTS.md: "
+                "it removes most of D's errors but not the run's decline)"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from zole.checkpoint import load_checkpoint, read_checkpoint
+from zole.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from zole.cli import UserError
 from zole.data import MixedStereo
 from zole.evaluation import model_predictor
@@ -139,6 +139,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--batch-size", "0"], "--batch-size must be >= 1"),
     (["--seed", "-1"], "--seed must be >= 0, got -1"),
     (["--batch-seed", "-2"], "--batch-seed must be >= 0, got -2"),
+    (["--pseudo-check", "-1"], "--pseudo-check must be >= 0 (0: off), got -1.0"),
+    (["--pseudo-check", "nan"], "--pseudo-check must be >= 0 (0: off), got nan"),
     (["--device", "bogus"], "--device bogus: not a device"),
     (["--resume", "--overwrite"], "--resume and --overwrite"),
 ])
@@ -219,6 +221,62 @@ def test_unzoomed_pseudo_level_keeps_the_zoomed_shape_at_the_plain_mean(tiny_che
         model.Convolution11.bias.fill_(4.0)
     assert torch.equal(pseudo_ground_truth(model, left, right, 1.5, "unzoomed"),
                        predict_tensor(model, left, right, zoom=1.5))
+
+
+def test_left_right_check_keeps_d_where_the_two_views_agree(monkeypatch):
+    # left D = 4 everywhere; right D = 4 except 9 on columns 20..29: the left pixels whose match
+    # x - 4 falls there (x = 24..33) fail, as do x < 4, whose match leaves the right image
+    h, w = 6, 48
+    left, right = torch.rand(2, 3, h, w) * 255, torch.rand(2, 3, h, w) * 255
+    fine = torch.full((2, 1, h, w), 4.0)
+    right_view = torch.full((2, 1, h, w), 4.0)
+    right_view[..., 20:30] = 9.0
+    right_view[1, ..., 40:] = 4.5  # within 1 px: agrees
+    seen = []
+
+    def stub(model, a, b, zoom, level):
+        seen.append((a, b, zoom, level))
+        return right_view.flip(-1)  # the mirrored pair's positive disparity
+
+    monkeypatch.setattr(zole_train, "pseudo_ground_truth", stub)
+    checked = zole_train.left_right_checked("model", left, right, fine, 1.5, 1.0, "zoomed")
+    (a, b, zoom, level), = seen
+    assert torch.equal(a, right.flip(-1)) and torch.equal(b, left.flip(-1)) and (zoom, level) == (1.5, "zoomed")
+    expected = torch.ones(w, dtype=torch.bool)
+    expected[:4] = False
+    expected[24:34] = False
+    assert torch.equal(torch.isfinite(checked), expected.expand(2, 1, h, w))
+    assert torch.equal(checked[torch.isfinite(checked)], fine[torch.isfinite(checked)])
+    wide = zole_train.left_right_checked("model", left, right, fine, 1.5, 5.0)  # 9 - 4 <= 5
+    assert int(torch.isnan(wide).sum()) == 2 * h * 4
+
+
+def test_pseudo_check_runs_and_masks_the_target_term(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+    checked = []
+    real = zole_train.left_right_checked
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        checked.append(float(torch.isnan(out).float().mean()))
+        return out
+
+    monkeypatch.setattr(zole_train, "left_right_checked", spy)
+    model = load_checkpoint(tiny_checkpoint)
+    with torch.no_grad():  # predict_flow1 biased to a positive disparity: left borders fail
+        model.Convolution11.bias.fill_(-4.0)
+    biased = tmp_path / "biased.pt"
+    save_checkpoint(biased, model, {"source": "test", "training": "random init, biased"})
+    out = tmp_path / "checked"
+    run = _run(tiny_args(str(biased), out, "--iterations", "4", "--pseudo-check", "1",
+                         "--target-fraction", "0.5"))
+    train_zole(run, argv=["test"], progress=False)
+    assert checked and all(0 < share < 1 for share in checked)  # some pixels kept, some not
+    assert json.loads((out / "config.json").read_text())["zole"]["pseudo_check"] == 1.0
+    assert all(math.isfinite(row["loss"]) for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+               if "loss" in row)
+    checked.clear()
+    train_zole(_run(tiny_args(tiny_checkpoint, tmp_path / "plain", "--iterations", "2")), argv=["test"], progress=False)
+    assert not checked  # off by default: eq. (1) as published
 
 
 def test_zoom_teacher_keeps_its_copy_for_every_iterations_and_round_trips(tiny_checkpoint):

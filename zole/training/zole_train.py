@@ -11,6 +11,8 @@ batch:
   ``ZoomTeacher``: a copy refreshed every --teacher-every 60 iterations by default (eq. (3)'s
   iteration k solved by 60 steps), or the current weights with --teacher-every 1, Algorithm 1
   as printed, which collapses on the phone domain (the README says how that was measured);
+- with --pseudo-check T > 0 (off by default), D only where it passes a T-pixel left-right
+  check against the right view's D (``left_right_checked``); the L1 ignores the other pixels;
 - the current estimate S(P; Theta(k)) is the training forward itself, detached;
 - the graph Laplacians come from (left image, current estimate, D) (``GraphLaplacianLayer``).
 
@@ -44,6 +46,7 @@ from typing import Dict, Optional, Tuple
 import torch
 
 from layers import graph_laplacian_loss, weighted_l1_loss
+from zole.baselines.ad_census import left_right_consistency
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
@@ -142,6 +145,8 @@ def _check(run: ZoleRun) -> None:
             raise UserError(f"--{str(error).replace('target_fraction', 'target-fraction', 1)}") from None
     if not (math.isfinite(cfg.test_scale) and cfg.test_scale > 0):
         raise UserError(f"--test-scale must be > 0, got {cfg.test_scale}")
+    if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
+        raise UserError(f"--pseudo-check must be >= 0 (0: off), got {cfg.pseudo_check}")
     for size in cfg.crop:
         if size < 64 or size % 64:
             raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]}: DispNetC needs positive multiples of 64")
@@ -261,6 +266,24 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     return fine * factor
 
 
+def left_right_checked(model, left: torch.Tensor, right: torch.Tensor, fine: torch.Tensor,
+                       zoom: float, threshold: float, level: str = "zoomed") -> torch.Tensor:
+    """``fine`` (the left view's D, B x 1 x H x W) with NaN where it fails a left-right check.
+
+    The right view's D is eq. (1) on the mirrored, swapped pair (flip(right), flip(left)), whose
+    positive disparity, flipped back, is the right view's. A left pixel x keeps D(x) where its
+    match lies inside the right image and the two views' D agree within ``threshold`` pixels
+    there (``zole.baselines.ad_census.left_right_consistency``, the check of the AD-Census
+    proxy). Occluded pixels and mismatches fail, which is where the zoomed D is most often
+    wrong; the L1 (``WeightedL1Loss``) ignores NaN targets.
+    """
+    mirrored = pseudo_ground_truth(model, right.flip(-1), left.flip(-1), zoom, level).flip(-1)
+    keep = torch.stack([torch.from_numpy(left_right_consistency(d[0].cpu().numpy(), m[0].cpu().numpy(),
+                                                                threshold))
+                        for d, m in zip(fine, mirrored)]).unsqueeze(1).to(fine.device)
+    return torch.where(keep, fine, torch.full_like(fine, float("nan")))
+
+
 def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
               teacher: Optional[ZoomTeacher] = None):
     """The loss of one iteration of Algorithm 1 (one function for every mode). ``ddp_model``:
@@ -278,6 +301,7 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         is_target = (~batch["is_synthetic"]).to(device)
         target = batch["disp"].to(device)
         diverged = None
+        guide = None
         if cfg.mode == "tonioni" and "proxy" in batch:
             target[is_target] = batch["proxy"].to(device)[is_target]
         elif cfg.mode != "dispnetc-80" and bool(is_target.any()):
@@ -286,6 +310,11 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
                                        cfg.zoom, cfg.pseudo_level)
             if not all_finite([fine]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
+            # the graph Laplacians are built from the whole D; the L1 sees only checked pixels
+            guide = fine
+            if cfg.pseudo_check > 0 and diverged is None:
+                fine = left_right_checked(teacher.at(iteration), left[is_target], right[is_target],
+                                          fine, cfg.zoom, cfg.pseudo_check, cfg.pseudo_level)
             target[is_target] = fine
         model.train()
         predictions = ddp_model(model.preprocess(left, "left"), model.preprocess(right, "right"))
@@ -308,7 +337,7 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
                 # S(P; Theta(k)) is this forward, detached: no second forward.
                 current = pred[is_target]
                 lap = graph_laplacian_loss(current, left[is_target], current.detach(),
-                                           target[is_target], **graph)
+                                           guide, **graph)
                 if cfg.graph_normalization == "pixel":
                     lap = lap / float(cfg.graph.patch_size ** 2)
             else:
@@ -368,4 +397,5 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
-           "resolve_run", "train_zole", "make_step", "pseudo_ground_truth", "ZoomTeacher"]
+           "resolve_run", "train_zole", "make_step", "pseudo_ground_truth", "left_right_checked",
+           "ZoomTeacher"]
