@@ -272,8 +272,9 @@ def test_pseudo_check_runs_and_masks_the_target_term(tiny_checkpoint, tiny_args,
     train_zole(run, argv=["test"], progress=False)
     assert checked and all(0 < share < 1 for share in checked)  # some pixels kept, some not
     assert json.loads((out / "config.json").read_text())["zole"]["pseudo_check"] == 1.0
-    assert all(math.isfinite(row["loss"]) for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
-               if "loss" in row)
+    losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+              if "loss" in row]
+    assert len(losses) == 4 and all(math.isfinite(loss) for loss in losses)
     checked.clear()
     train_zole(_run(tiny_args(tiny_checkpoint, tmp_path / "plain", "--iterations", "2")), argv=["test"], progress=False)
     assert not checked  # off by default: eq. (1) as published
