@@ -70,6 +70,9 @@ def test_a_zoomed_prediction_equal_to_the_truth_is_closer_everywhere():
         assert comparison.d.epe == 0.0 and comparison.d.three_px == 0.0
         assert comparison.d.bin_ratio == pytest.approx((1.0,) * 4)
         assert comparison.holds
+        assert comparison.d.pair_level_median == 0.0 and comparison.level_closer == 1.0
+    assert result.s.pair_level_median == pytest.approx(math.log(2))
+    assert result.s.pair_level_mean == pytest.approx(math.log(2))
     assert sum(result.bin_pixels) == np.sum(truth <= np.percentile(truth, 99))
 
 
@@ -80,6 +83,26 @@ def test_a_zoomed_prediction_biased_below_the_plain_one_is_never_closer():
     assert comparison.closer == 0.0 and comparison.towards == 0.0
     assert comparison.mean_shift < 0 and not comparison.holds
     assert comparison.d.bin_ratio == pytest.approx((0.4,) * 8)
+    assert comparison.d.pair_level_mean == pytest.approx(math.log(2.5)) and comparison.level_closer == 0.0
+
+
+def test_the_per_pair_level_counts_pairs_not_pixels():
+    # S is 0.8 of the truth on every pair; D is exact on the first pair, half the truth on the
+    # second and twice it on the third: its pixels are closer on one pair, its level off by
+    # log 2 on two.
+    pairs = _coded_pairs(count=3)
+    factors = {1.0: [0.8] * 3, 1.5: [1.0, 0.5, 2.0]}
+
+    def predictor_at(zoom):
+        calls = iter(factors[zoom])
+        return lambda left, right: left[:, :1].clone() * next(calls)
+
+    result = zoom_premise(predictor_at, pairs, zooms=(1.5,), batch_size=1)
+    (comparison,) = result.zooms
+    assert result.s.pair_level_median == pytest.approx(math.log(1.25))
+    assert comparison.d.pair_level_median == pytest.approx(math.log(2))
+    assert comparison.d.pair_level_mean == pytest.approx(2 * math.log(2) / 3)
+    assert comparison.level_closer == pytest.approx(1 / 3)
 
 
 def test_pixels_within_the_tolerance_are_not_pushed():
@@ -198,12 +221,16 @@ def test_tool_checks_both_embedded_domains(tiny_checkpoint, tmp_path, capsys):
         assert zoom["zoom"] == 1.5 and 0.0 <= zoom["closer"] <= 1.0
         assert zoom["holds"] == (zoom["closer"] > 0.5 and zoom["towards"] > 0.5)
         assert len(zoom["d"]["bin_ratio"]) == 3 and len(entry["premise"]["bin_edges"]) == 4
+        assert 0.0 <= zoom["level_closer"] <= 1.0
+        level = zoom["d"]["pair_level_mean"]  # None: inf, a pair with no positive mean
+        assert level is None or level >= 0.0
         assert [(d["teacher_every"], d["zoom"]) for d in entry["drift"]] == [
             (1, 1.0), (1, 1.5), (60, 1.0), (60, 1.5)]  # Algorithm 1 as printed, the default
         assert all(d["iterations"] == 2 and d["mean_after"] is not None for d in entry["drift"])
     table = (tmp_path / "premise.md").read_text()
     assert table.count("### Premise check") == 2 and "| D (r = 1.5) |" in table
     assert "1 (control)" in table
+    assert table.count("Each pair's level") == 2 and "pairs whose level D has closer" in table
     assert json.loads((tmp_path / "config.json").read_text())["drift_iterations"] == 2
     assert (tmp_path / "command.sh").is_file()
     assert "push towards GT" in capsys.readouterr().out

@@ -154,7 +154,7 @@ def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_p
 def test_an_unknown_pseudo_level_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
     run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))  # argparse's choices guard the CLI
     run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, pseudo_level="median"))
-    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, got 'median'"):
+    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, got 'median'"):
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "out").exists()
 
@@ -215,12 +215,45 @@ def test_unzoomed_pseudo_level_keeps_the_zoomed_shape_at_the_plain_mean(tiny_che
         assert torch.allclose(unzoomed[pair], zoomed[pair] * factor, rtol=1e-5)
         assert torch.isclose(unzoomed[pair].mean(), plain[pair].mean(), rtol=1e-5)
     assert torch.equal(pseudo_ground_truth(model, left, right, 1, "unzoomed"), plain)
-    with pytest.raises(ValueError, match="level must be one of zoomed, unzoomed"):
+    with pytest.raises(ValueError, match="level must be one of zoomed, unzoomed, photometric"):
         pseudo_ground_truth(model, left, right, 1.5, "median")
     with torch.no_grad():  # a D with no positive mean (a collapsed network) is left as it is
         model.Convolution11.bias.fill_(4.0)
     assert torch.equal(pseudo_ground_truth(model, left, right, 1.5, "unzoomed"),
                        predict_tensor(model, left, right, zoom=1.5))
+
+
+def _shifted_pairs(shifts, height=24, width=96, seed=0):
+    """Left views that are their right views moved right by ``shifts`` pixels: the true
+    disparity of pair k is shifts[k] on every pixel past it."""
+    generator = torch.Generator().manual_seed(seed)
+    right = torch.rand(len(shifts), 3, height, width + max(shifts), generator=generator) * 255
+    right = torch.nn.functional.avg_pool2d(right, 3, stride=1, padding=1)  # smooth enough to interpolate
+    left = torch.stack([view[..., max(shifts) - shift:max(shifts) - shift + width] for view, shift in zip(right, shifts)])
+    return left, right[..., max(shifts):max(shifts) + width].contiguous()
+
+
+def test_photometric_level_finds_each_pairs_disparity_scale():
+    left, right = _shifted_pairs([6, 4])
+    guess = torch.full((2, 1, 24, 96), 5.0)  # 6/5 and 4/5 of the truth
+    factors = zole_train.photometric_level(left, right, guess)
+    assert factors.shape == (2, 1, 1, 1)
+    assert (guess * factors).flatten(1).mean(1).tolist() == pytest.approx([6.0, 4.0], abs=0.1)
+    assert zole_train.photometric_level(left, right, torch.tensor([6.0, 4.0]).view(2, 1, 1, 1).expand(2, 1, 24, 96)
+                                        ).flatten().tolist() == pytest.approx([1.0, 1.0], abs=0.02)
+
+
+def test_photometric_pseudo_level_rescales_eq_1_by_the_images(monkeypatch):
+    left, right = _shifted_pairs([6, 4])
+    asked = []
+
+    def fake_eq_1(model, l, r, zoom=1.0):  # D in the pair's pixels: 5 everywhere
+        asked.append(zoom)
+        return torch.full((2, 1, 24, 96), 5.0)
+
+    monkeypatch.setattr(zole_train, "predict_tensor", fake_eq_1)
+    d = zole_train.pseudo_ground_truth(None, left, right, 1.5, "photometric")
+    assert asked == [1.5] and d.flatten(1).mean(1).tolist() == pytest.approx([6.0, 4.0], abs=0.1)
 
 
 def test_left_right_check_keeps_d_where_the_two_views_agree(monkeypatch):
@@ -278,6 +311,26 @@ def test_pseudo_check_runs_and_masks_the_target_term(tiny_checkpoint, tiny_args,
     checked.clear()
     train_zole(_run(tiny_args(tiny_checkpoint, tmp_path / "plain", "--iterations", "2")), argv=["test"], progress=False)
     assert not checked  # off by default: eq. (1) as published
+
+
+def test_photometric_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+    factors = []
+    real = zole_train.photometric_level
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        factors.extend(out.flatten().tolist())
+        return out
+
+    monkeypatch.setattr(zole_train, "photometric_level", spy)
+    out = tmp_path / "photometric"
+    train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--pseudo-level", "photometric",
+                              "--target-fraction", "0.5")), argv=["test"], progress=False)
+    assert factors and all(min(abs(f - s) for s in zole_train.PHOTOMETRIC_SCALES) < 1e-6 for f in factors)
+    assert json.loads((out / "config.json").read_text())["zole"]["pseudo_level"] == "photometric"
+    losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+              if "loss" in row]
+    assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
 
 
 def test_zoom_teacher_keeps_its_copy_for_every_iterations_and_round_trips(tiny_checkpoint):

@@ -12,7 +12,12 @@ measures, for each zoom ratio r:
    sign(GT - S) ("towards"); mean(D - S); EPE and 3-px error of S and D;
 2. the same call: per ground-truth bin (``bins`` equal bins from the smallest true disparity
    to its ``percentile``-th percentile, pooled over the pairs), mean prediction / mean truth
-   for S and for each D (1 is unbiased; a ratio below 1 under-estimates);
+   for S and for each D (1 is unbiased; a ratio below 1 under-estimates); and each pair's
+   level, |log(mean prediction / mean truth)| over its valid pixels, its median and mean over
+   the pairs for S and for each D, and the fraction of the pairs whose level D has closer to
+   the truth than S. Pixel counts can favour D while its per-pair level is as far off as S's:
+   on the embedded phone domain (about 10% off per pair, against 1% on synthetic-80) that is
+   what made the student worse (docs/RESULTS.md, "What in D does the harm");
 3. ``drift_test``: the mean predicted disparity over the pairs before and after a few
    iterations of target-only self-training (the L1 to D of Algorithm 1, ``mode zole-s``: no
    ground truth, no synthetic pairs, no graph term), one fresh copy of the model per r and
@@ -79,6 +84,10 @@ class MapStats:
     bin_epe: Tuple[float, ...] = ()       # EPE per ground-truth bin (NaN: empty)
     bin_three_px: Tuple[float, ...] = ()  # 3-px error per ground-truth bin (NaN: empty)
     three_px_far: float = math.nan  # 3-px error where the truth >= a tenth of the top bin edge
+    # Each pair's level: |log(mean prediction / mean truth)| over its valid pixels, median and
+    # mean over the pairs (inf where a pair's mean prediction is not positive).
+    pair_level_median: float = math.nan
+    pair_level_mean: float = math.nan
 
 
 @dataclass
@@ -91,6 +100,7 @@ class ZoomComparison:
     pushed: float      # fraction of valid pixels with |D - S| > tolerance
     towards: float     # among the pushed pixels: fraction with sign(D - S) = sign(GT - S)
     mean_shift: float  # mean(D - S) over the valid pixels
+    level_closer: float = math.nan  # fraction of the pairs whose level D has closer to the truth than S
 
     @property
     def holds(self) -> bool:
@@ -250,6 +260,20 @@ class _MapSums:
                         three_px_far=float(_ratio(self.far_wrong, self.far_count)))
 
 
+def _level_error(pred: np.ndarray, truth: np.ndarray) -> float:
+    """|log(mean prediction / mean truth)| of one pair's valid pixels (inf: no positive mean)."""
+    mean_pred, mean_truth = float(np.mean(pred)), float(np.mean(truth))
+    if not (mean_pred > 0 and mean_truth > 0):
+        return math.inf
+    return abs(math.log(mean_pred / mean_truth))
+
+
+def _with_levels(stats: MapStats, errors: Sequence[float]) -> MapStats:
+    errors = np.asarray(errors, dtype=np.float64)
+    return replace(stats, pair_level_median=float(np.median(errors)),
+                               pair_level_mean=float(np.mean(errors)))
+
+
 def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_truth=None,
                  zooms: Sequence[float] = DEFAULT_ZOOMS, bins: int = 8,
                  percentile: float = 99.0, tolerance: float = 0.1, batch_size: int = 4,
@@ -279,6 +303,7 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
     d_sums = {zoom: _MapSums(bins, far_from) for zoom in zooms}
     counts = {zoom: {"closer": 0, "pushed": 0, "towards": 0, "shift": 0.0} for zoom in zooms}
     truth_per_bin, pixels_per_bin, valid_pixels, truth_total = np.zeros(bins), np.zeros(bins, int), 0, 0.0
+    levels = {zoom: [] for zoom in [1.0] + zooms}  # per pair: |log(mean prediction / mean truth)|
     for indices, batch in _batches(dataset, batch_size, progress, "premise"):
         predictions = {zoom: predict(batch["left"], batch["right"])
                        for zoom, predict in predictors.items()}
@@ -297,17 +322,22 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
             pixels_per_bin += np.bincount(bin_index[bin_index >= 0], minlength=bins)
             s = _map(predictions[1.0], row, truth.shape)[valid]
             s_sums.add(s, gt, bin_index)
+            levels[1.0].append(_level_error(s, gt))
             for zoom in zooms:
                 d = _map(predictions[zoom], row, truth.shape)[valid]
                 d_sums[zoom].add(d, gt, bin_index)
+                levels[zoom].append(_level_error(d, gt))
                 pushed = np.abs(d - s) > tolerance
                 count = counts[zoom]
                 count["closer"] += int((np.abs(d - gt) < np.abs(s - gt)).sum())
                 count["pushed"] += int(pushed.sum())
                 count["towards"] += int((np.sign(d - s) == np.sign(gt - s))[pushed].sum())
                 count["shift"] += float((d - s).sum())
+    s_levels = np.asarray(levels[1.0])
     comparisons = tuple(
-        ZoomComparison(zoom=zoom, d=d_sums[zoom].stats(valid_pixels, truth_per_bin, pixels_per_bin),
+        ZoomComparison(zoom=zoom, d=_with_levels(d_sums[zoom].stats(valid_pixels, truth_per_bin, pixels_per_bin),
+                                                 levels[zoom]),
+                       level_closer=float(np.mean(np.asarray(levels[zoom]) < s_levels)),
                        closer=counts[zoom]["closer"] / valid_pixels,
                        pushed=counts[zoom]["pushed"] / valid_pixels,
                        towards=(counts[zoom]["towards"] / counts[zoom]["pushed"]
@@ -318,7 +348,8 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
                          mean_truth=truth_total / valid_pixels, tolerance=float(tolerance),
                          bin_edges=tuple(float(e) for e in edges),
                          bin_pixels=tuple(int(c) for c in pixels_per_bin),
-                         s=s_sums.stats(valid_pixels, truth_per_bin, pixels_per_bin),
+                         s=_with_levels(s_sums.stats(valid_pixels, truth_per_bin, pixels_per_bin),
+                                        levels[1.0]),
                          zooms=comparisons)
 
 
@@ -484,6 +515,10 @@ def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftRe
     accuracy = _table(["GT bin (px)"] + bins,
                       [["S: EPE"] + [_number(v, 2) for v in premise.s.bin_epe],
                        ["S: 3-px error"] + [_percent(v) for v in premise.s.bin_three_px]])
+    levels = _table(["map", "median over the pairs", "mean", "pairs whose level D has closer to the truth than S"],
+                    [["S (r = 1)", _number(premise.s.pair_level_median), _number(premise.s.pair_level_mean), "-"]]
+                    + [[f"D (r = {c.zoom:g})", _number(c.d.pair_level_median), _number(c.d.pair_level_mean),
+                        _percent(c.level_closer)] for c in premise.zooms])
     far = (f"3-px error of S where the truth is at least a tenth of the top bin edge "
            f"({edges[-1] / 10:.1f} px): {_percent(premise.s.three_px_far)}.")
     third = _table(["self-training r", "D's weights", "iterations", "mean S before", "mean S after",
@@ -504,6 +539,10 @@ def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftRe
             f"{premise.mean_truth:.3f} px. {verdict}\n\n"
             f"D against S and the ground truth (valid pixels):\n\n{first}\n\n"
             f"Mean prediction / mean truth per ground-truth bin:\n\n{second}\n\n"
+            f"Each pair's level, abs(log(mean prediction / mean truth)) over its valid pixels "
+            f"(0.1: about 10% off). Labels whose level is off per pair, even S's own level "
+            f"put on the true disparity map, make a student worse on these domains "
+            f"(docs/RESULTS.md, 'What in D does the harm'):\n\n{levels}\n\n"
             f"The model (S) per ground-truth bin:\n\n{accuracy}\n\n{far}\n\n"
             f"Target-only self-training (L1 to D, no ground truth); mean S over every pixel "
             f"of the pairs:\n\n"

@@ -54,6 +54,7 @@ from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
 from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
+from zole.metrics import psnr, warp_right_to_left
 from zole.models import make_trainable
 from zole.pt_format import model_with_weights
 from zole.evaluation import evaluate, model_predictor
@@ -242,13 +243,40 @@ class ZoomTeacher:
         self.copy.load_state_dict(state["weights"])
 
 
+# The factors --pseudo-level photometric tries: 0.7 .. 1.4, 29 steps of 2.5%. The shipped model's
+# per-pair level on the embedded phone pairs is off by about 10% (median), 20% (mean).
+PHOTOMETRIC_SCALES = tuple(float(v) for v in torch.logspace(math.log10(0.7), math.log10(1.4), 29, dtype=torch.float64))
+
+
+def photometric_level(left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor,
+                      scales=PHOTOMETRIC_SCALES) -> torch.Tensor:
+    """Per pair, the factor of ``scales`` whose multiple of ``disparity`` (B x 1 x H x W, left
+    view, positive) synthesises the left view from the right one with the highest PSNR (the
+    paper's validation criterion, over the pixels whose source lies inside the right image);
+    B x 1 x 1 x 1. The images alone decide: no ground truth."""
+    best = []
+    for pair in range(disparity.shape[0]):
+        views = left[pair:pair + 1], right[pair:pair + 1], disparity[pair:pair + 1]
+        scores = []
+        for scale in scales:
+            synthesised, inside = warp_right_to_left(views[1], views[2] * scale, return_mask=True)
+            scores.append(psnr(synthesised, views[0], inside))
+        best.append(scales[max(range(len(scales)), key=scores.__getitem__)])
+    return torch.tensor(best, dtype=disparity.dtype, device=disparity.device).view(-1, 1, 1, 1)
+
+
 def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: float,
                         level: str = "zoomed") -> torch.Tensor:
     """The zoomed pseudo ground truth D of eq. (1), B x 1 x H x W, without gradient.
 
     ``level`` "zoomed": eq. (1) as printed. "unzoomed": each pair's D multiplied by
     mean(S(P)) / mean(D), S(P) the same weights' prediction at r = 1, so that D keeps the
-    zoom's finer structure but not a shift of its level. The reason to try it: on the embedded
+    zoom's finer structure but not a shift of its level. "photometric": each pair's D
+    multiplied by ``photometric_level``, the factor whose warp fits the pair best; the reason
+    to try it (docs/RESULTS.md, "What in D does the harm"): labels whose per-pair level is off
+    made the student worse, even with the true disparity map under them, and on the phone pairs
+    the warp's PSNR halves D's per-pair level error (median 0.095 -> 0.050 on 48 training
+    pairs). The reason to try it: on the embedded
     phone domain the 18.2k-iteration model predicted less disparity the more the pair was
     enlarged (mean prediction / truth 0.88 at r = 1, 0.84 at 4/3). Measured (docs/RESULTS.md,
     "What moves the phone figures"): it slows the fall of the phone level over a run but does
@@ -257,6 +285,8 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
     fine = predict_tensor(model, left, right, zoom=zoom)
+    if level == "photometric":
+        return fine * photometric_level(left, right, fine)
     if level == "zoomed" or zoom == 1:
         return fine
     plain = predict_tensor(model, left, right).mean(dim=(1, 2, 3), keepdim=True)
@@ -398,4 +428,5 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
            "resolve_run", "train_zole", "make_step", "pseudo_ground_truth", "left_right_checked",
+           "photometric_level", "PHOTOMETRIC_SCALES",
            "ZoomTeacher"]
