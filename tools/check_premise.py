@@ -9,7 +9,9 @@ synthetic-80), three tables:
 1. the fraction of valid pixels where D is closer to the truth than S, the fraction of the
    pixels D moves (|D - S| > --tolerance) that it moves towards the truth, mean(D - S), and
    EPE / 3-px error of S and D;
-2. mean prediction / mean truth per ground-truth bin, for S and each D;
+2. mean prediction / mean truth per ground-truth bin, for S and each D, and each pair's level
+   error |log(mean prediction / mean truth)| (median and mean over the pairs, and how many
+   pairs D has closer than S): a label off in level per pair makes the student worse;
 3. the mean prediction over the pairs before and after --drift-iterations of target-only
    self-training (L1 to D, no ground truth, no synthetic pairs, no graph term; Adam, lr 5e-5),
    for each r and r = 1 as control, with the EPE after.
