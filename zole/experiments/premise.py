@@ -260,9 +260,9 @@ class _MapSums:
                         three_px_far=float(_ratio(self.far_wrong, self.far_count)))
 
 
-def _level_error(pred: np.ndarray, truth: np.ndarray) -> float:
+def _level_error(pred: np.ndarray, mean_truth: float) -> float:
     """|log(mean prediction / mean truth)| of one pair's valid pixels (inf: no positive mean)."""
-    mean_pred, mean_truth = float(np.mean(pred)), float(np.mean(truth))
+    mean_pred = float(np.mean(pred))
     if not (mean_pred > 0 and mean_truth > 0):
         return math.inf
     return abs(math.log(mean_pred / mean_truth))
@@ -271,7 +271,7 @@ def _level_error(pred: np.ndarray, truth: np.ndarray) -> float:
 def _with_levels(stats: MapStats, errors: Sequence[float]) -> MapStats:
     errors = np.asarray(errors, dtype=np.float64)
     return replace(stats, pair_level_median=float(np.median(errors)),
-                               pair_level_mean=float(np.mean(errors)))
+                   pair_level_mean=float(np.mean(errors)))
 
 
 def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_truth=None,
@@ -322,11 +322,12 @@ def zoom_premise(predictor_at: Callable[[float], Predictor], dataset, ground_tru
             pixels_per_bin += np.bincount(bin_index[bin_index >= 0], minlength=bins)
             s = _map(predictions[1.0], row, truth.shape)[valid]
             s_sums.add(s, gt, bin_index)
-            levels[1.0].append(_level_error(s, gt))
+            pair_truth = float(gt.mean())
+            levels[1.0].append(_level_error(s, pair_truth))
             for zoom in zooms:
                 d = _map(predictions[zoom], row, truth.shape)[valid]
                 d_sums[zoom].add(d, gt, bin_index)
-                levels[zoom].append(_level_error(d, gt))
+                levels[zoom].append(_level_error(d, pair_truth))
                 pushed = np.abs(d - s) > tolerance
                 count = counts[zoom]
                 count["closer"] += int((np.abs(d - gt) < np.abs(s - gt)).sum())
@@ -541,7 +542,7 @@ def premise_markdown(title: str, premise: PremiseResult, drift: Sequence[DriftRe
             f"Mean prediction / mean truth per ground-truth bin:\n\n{second}\n\n"
             f"Each pair's level, abs(log(mean prediction / mean truth)) over its valid pixels "
             f"(0.1: about 10% off). Labels whose level is off per pair, even S's own level "
-            f"put on the true disparity map, make a student worse on these domains "
+            f"put on the true disparity map, made a student worse on the embedded domains "
             f"(docs/RESULTS.md, 'What in D does the harm'):\n\n{levels}\n\n"
             f"The model (S) per ground-truth bin:\n\n{accuracy}\n\n{far}\n\n"
             f"Target-only self-training (L1 to D, no ground truth); mean S over every pixel "

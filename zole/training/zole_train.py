@@ -254,13 +254,15 @@ def photometric_level(left: torch.Tensor, right: torch.Tensor, disparity: torch.
     view, positive) synthesises the left view from the right one with the highest PSNR (the
     paper's validation criterion, over the pixels whose source lies inside the right image);
     B x 1 x 1 x 1. The images alone decide: no ground truth."""
+    # One warp per factor: batching the factors into one warp was 4x slower (float64 PSNR over
+    # 29 copies of the pair).
     best = []
     for pair in range(disparity.shape[0]):
-        views = left[pair:pair + 1], right[pair:pair + 1], disparity[pair:pair + 1]
+        l, r, d = left[pair:pair + 1], right[pair:pair + 1], disparity[pair:pair + 1]
         scores = []
         for scale in scales:
-            synthesised, inside = warp_right_to_left(views[1], views[2] * scale, return_mask=True)
-            scores.append(psnr(synthesised, views[0], inside))
+            synthesised, inside = warp_right_to_left(r, d * scale, return_mask=True)
+            scores.append(psnr(synthesised, l, inside))
         best.append(scales[max(range(len(scales)), key=scores.__getitem__)])
     return torch.tensor(best, dtype=disparity.dtype, device=disparity.device).view(-1, 1, 1, 1)
 
@@ -271,16 +273,18 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
 
     ``level`` "zoomed": eq. (1) as printed. "unzoomed": each pair's D multiplied by
     mean(S(P)) / mean(D), S(P) the same weights' prediction at r = 1, so that D keeps the
-    zoom's finer structure but not a shift of its level. "photometric": each pair's D
-    multiplied by ``photometric_level``, the factor whose warp fits the pair best; the reason
-    to try it (docs/RESULTS.md, "What in D does the harm"): labels whose per-pair level is off
-    made the student worse, even with the true disparity map under them, and on the phone pairs
-    the warp's PSNR halves D's per-pair level error (median 0.095 -> 0.050 on 48 training
-    pairs). The reason to try it: on the embedded
+    zoom's finer structure but not a shift of its level. The reason to try it: on the embedded
     phone domain the 18.2k-iteration model predicted less disparity the more the pair was
     enlarged (mean prediction / truth 0.88 at r = 1, 0.84 at 4/3). Measured (docs/RESULTS.md,
     "What moves the phone figures"): it slows the fall of the phone level over a run but does
     not stop it, because D was not what lowered it (D / S 0.98-1.03 during training).
+
+    "photometric": each pair's D multiplied by ``photometric_level``, the factor whose warp
+    fits the pair best. The reason to try it (docs/RESULTS.md, "What in D does the harm"):
+    labels whose per-pair level is off made the student worse, even with the true disparity
+    map under them, and on the phone pairs the warp's PSNR halves D's per-pair level error
+    (median 0.095 -> 0.050 on 48 training pairs). Measured: it slows the decline in all three
+    batch seeds but does not stop it.
     """
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
