@@ -92,3 +92,34 @@ def test_rewrites_keep_the_result_and_the_weight_names(model):
     assert np.abs(reference).max() > 0.1
     for graph in (optimized, folded):
         np.testing.assert_allclose(_run(graph, feed), reference, rtol=1e-4, atol=1e-4)
+
+
+def test_no_dead_nodes_and_conv2_reads_conv1s_stacked_output(model):
+    for graph in (export_network(model), export_network(model, fold_weights=True)):
+        consumed = {name for node in graph.graph.node for name in node.input}
+        outputs = {output.name for output in graph.graph.output}
+        dead = [node.name for node in graph.graph.node
+                if not any(name in consumed or name in outputs for name in node.output)]
+        assert not dead
+        producers = {output: node for node in graph.graph.node for output in node.output}
+        conv2 = next(node for node in graph.graph.node
+                     if node.op_type == "Conv" and node.input[1].startswith("conv2.weight"))
+        relu = producers[conv2.input[0]]
+        assert relu.op_type == "LeakyRelu"  # not a Concat of conv1's two halves
+        assert producers[relu.input[0]].input[1].startswith("conv1.weight")
+
+
+def test_drop_dead_nodes_keeps_what_the_output_needs():
+    from zole.onnx.optimize import drop_dead_nodes
+    x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2])
+    y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [2])
+    nodes = [onnx.helper.make_node("Relu", ["x"], ["a"], name="used"),
+             onnx.helper.make_node("Neg", ["x"], ["unused"], name="dead"),
+             onnx.helper.make_node("Abs", ["unused"], ["unused2"], name="dead2"),
+             onnx.helper.make_node("Neg", ["a"], ["y"], name="out")]
+    graph = onnx.helper.make_model(onnx.helper.make_graph(nodes, "g", [x], [y]), ir_version=8,
+                                   opset_imports=[onnx.helper.make_opsetid("", 17)])
+    assert drop_dead_nodes(graph) == 2
+    assert [node.name for node in graph.graph.node] == ["used", "out"]
+    feed = {"x": np.array([-1.0, 2.0], np.float32)}
+    np.testing.assert_array_equal(_run(graph, feed), [-0.0, -2.0])

@@ -409,20 +409,30 @@ class _DispNet(nn.Module):
                 f"{-(-width // INPUT_MULTIPLE) * INPUT_MULTIPLE} first (zole.inference.predict "
                 "does)")
 
-    def _run_layer(self, entry: LayerSpec, blobs: Dict[str, torch.Tensor]) -> None:
+    def _run_layer(self, entry: LayerSpec, blobs: Dict[str, torch.Tensor],
+                   stacks: Dict[Tuple[str, ...], torch.Tensor]) -> None:
         module = getattr(self, entry.name)
-        inputs = [blobs[g[0]] if len(g) == 1 else torch.cat([blobs[b] for b in g], 1)
-                  for g in entry.bottoms]
         # Shared weights (conv1/conv2 on both views): one call on the stacked batch is faster
-        # than two and is exactly Caffe's semantics of one layer with two bottoms.
-        x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, 0)
+        # than two and is exactly Caffe's semantics of one layer with two bottoms. A stack that
+        # an earlier shared layer made (conv1's output for conv2) is read as it is: stacking
+        # its two halves again would copy it, in PyTorch as in the exported ONNX graph.
+        views = tuple(group[0] for group in entry.bottoms)
+        if len(views) > 1 and all(len(group) == 1 for group in entry.bottoms) and views in stacks:
+            x = stacks[views]
+        else:
+            inputs = [blobs[g[0]] if len(g) == 1 else torch.cat([blobs[b] for b in g], 1)
+                      for g in entry.bottoms]
+            x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, 0)
         if self.channels_last_on_cpu and x.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)  # no-op once NHWC
         y = module(x)
         if entry.leaky_relu:
             y = F.leaky_relu(y, LEAKY_SLOPE, inplace=True)
-        outputs = (y,) if len(entry.tops) == 1 else y.chunk(len(entry.tops), 0)
-        for top, output in zip(entry.tops, outputs):
+        if len(entry.tops) == 1:
+            blobs[entry.tops[0]] = y
+            return
+        stacks[tuple(entry.tops)] = y
+        for top, output in zip(entry.tops, y.chunk(len(entry.tops), 0)):
             blobs[top] = output
 
     def forward_blobs(self, img0: torch.Tensor, img1: torch.Tensor,
@@ -431,14 +441,17 @@ class _DispNet(nn.Module):
         ``keep_all``, else the six predictions)."""
         self._check_inputs(img0, img1)
         blobs: Dict[str, torch.Tensor] = {"img0": img0, "img1": img1}
+        stacks: Dict[Tuple[str, ...], torch.Tensor] = {}
         for entry, drop in self._plan:
             if isinstance(entry, CorrelationSpec):
                 blobs[entry.top] = self.corr(blobs[entry.bottoms[0]], blobs[entry.bottoms[1]])
             else:
-                self._run_layer(entry, blobs)
+                self._run_layer(entry, blobs, stacks)
             if not keep_all:
                 for blob in drop:
                     del blobs[blob]
+                for views in [views for views in stacks if set(views) & set(drop)]:
+                    del stacks[views]
         return blobs
 
     def forward(self, img0: torch.Tensor, img1: torch.Tensor

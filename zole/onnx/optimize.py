@@ -21,6 +21,10 @@ and ``zole.onnx.weights`` inverts them (``unfold_weights``).
 a block while the leading parts fill whole blocks is computed as
 ``Conv(Concat(leading), W[:, :c]) + Conv(Concat(trailing), W[:, c:])`` (bias on the first).
 
+``drop_dead_nodes``: the Concat that a rewritten Conv read stays in the node list with no
+reader, and onnxruntime runs such nodes (at width 1.0 and 1024 x 1024, five Concats and 40 ms of
+a 3.5 s run); they are removed last.
+
 ``subpixel_deconvolutions``: a ConvTranspose of kernel 4, stride 2, pad 1 (every Deconvolution
 of the release) is four 2 x 2 convolutions, one per output phase, evaluated as one Conv with
 4 Cout outputs on the input padded by 1, whose phases are cropped and interleaved
@@ -39,7 +43,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["NCHWC_BLOCK", "optimize_for_cpu", "split_thin_concat_inputs",
-           "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
+           "subpixel_deconvolutions", "subpixel_weight", "drop_dead_nodes", "subpixel_weight_inverse",
            "unfold_weights"]
 
 # MLAS's NCHWc block is 16 floats with AVX-512 and 8 with AVX2; a multiple of 16 suits both.
@@ -268,6 +272,21 @@ def subpixel_deconvolutions(model: onnx.ModelProto, fold: bool = False) -> int:
     return count
 
 
+def drop_dead_nodes(model: onnx.ModelProto) -> int:
+    """Remove, in place, the nodes that no graph output depends on (the Concat that a
+    rewritten Conv read: onnxruntime would still run it). Returns how many it removed."""
+    needed = {output.name for output in model.graph.output}
+    kept = []
+    for node in reversed(model.graph.node):
+        if any(name in needed for name in node.output):
+            kept.append(node)
+            needed.update(name for name in node.input if name)
+    removed = len(model.graph.node) - len(kept)
+    del model.graph.node[:]
+    model.graph.node.extend(reversed(kept))
+    return removed
+
+
 def _drop_unused_initializers(model: onnx.ModelProto) -> None:
     used = {name for node in model.graph.node for name in node.input}
     kept = [tensor for tensor in model.graph.initializer if tensor.name in used]
@@ -277,11 +296,12 @@ def _drop_unused_initializers(model: onnx.ModelProto) -> None:
 
 def optimize_for_cpu(model: onnx.ModelProto, fold: bool = False) -> Dict[str, int]:
     """Both rewrites, in place (the channel split first: it reads the ConvTranspose weights
-    that give the flow's single channel). ``fold``: store the rearranged weights (and drop
+    that give the flow's single channel), then ``drop_dead_nodes``. ``fold``: store the rearranged weights (and drop
     the originals) instead of computing them in the graph. Returns how many nodes each
     rewrote."""
     counts = {"split_thin_concat_inputs": split_thin_concat_inputs(model, fold=fold),
-              "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold)}
+              "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold),
+              "drop_dead_nodes": drop_dead_nodes(model)}
     if fold:
         _drop_unused_initializers(model)
     return counts
