@@ -42,8 +42,8 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-__all__ = ["NCHWC_BLOCK", "optimize_for_cpu", "split_thin_concat_inputs",
-           "subpixel_deconvolutions", "subpixel_weight", "drop_dead_nodes", "subpixel_weight_inverse",
+__all__ = ["NCHWC_BLOCK", "drop_dead_nodes", "optimize_for_cpu", "split_thin_concat_inputs",
+           "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
            "unfold_weights"]
 
 # MLAS's NCHWc block is 16 floats with AVX-512 and 8 with AVX2; a multiple of 16 suits both.
@@ -296,9 +296,9 @@ def _drop_unused_initializers(model: onnx.ModelProto) -> None:
 
 def optimize_for_cpu(model: onnx.ModelProto, fold: bool = False) -> Dict[str, int]:
     """Both rewrites, in place (the channel split first: it reads the ConvTranspose weights
-    that give the flow's single channel), then ``drop_dead_nodes``. ``fold``: store the rearranged weights (and drop
-    the originals) instead of computing them in the graph. Returns how many nodes each
-    rewrote."""
+    that give the flow's single channel), then ``drop_dead_nodes``. ``fold``: store the
+    rearranged weights (and drop the originals) instead of computing them in the graph.
+    Returns how many nodes each step rewrote or removed."""
     counts = {"split_thin_concat_inputs": split_thin_concat_inputs(model, fold=fold),
               "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold),
               "drop_dead_nodes": drop_dead_nodes(model)}

@@ -243,8 +243,8 @@ class ZoomTeacher:
         self.copy.load_state_dict(state["weights"])
 
 
-# The factors --pseudo-level photometric tries: 0.7 .. 1.4, 29 steps of 2.5%. The shipped model's
-# per-pair level on the embedded phone pairs is off by about 10% (median), 20% (mean).
+# The factors --pseudo-level photometric tries: 0.7 .. 1.4, 29 steps of 2.5%. The pretrained
+# models' per-pair level on the embedded phone pairs is off by 9-17% (median), 16-19% (mean).
 PHOTOMETRIC_SCALES = tuple(float(v) for v in torch.logspace(math.log10(0.7), math.log10(1.4), 29, dtype=torch.float64))
 
 
