@@ -154,7 +154,7 @@ def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_p
 def test_an_unknown_pseudo_level_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
     run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))  # argparse's choices guard the CLI
     run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, pseudo_level="median"))
-    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, got 'median'"):
+    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, sgbm, got 'median'"):
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "out").exists()
 
@@ -267,7 +267,7 @@ def test_left_right_check_keeps_d_where_the_two_views_agree(monkeypatch):
     right_view[1, ..., 40:] = 4.5  # within 1 px: agrees
     seen = []
 
-    def stub(model, a, b, zoom, level):
+    def stub(model, a, b, zoom, level, max_disparity):
         seen.append((a, b, zoom, level))
         return right_view.flip(-1)  # the mirrored pair's positive disparity
 
@@ -282,6 +282,43 @@ def test_left_right_check_keeps_d_where_the_two_views_agree(monkeypatch):
     assert torch.equal(checked[torch.isfinite(checked)], fine[torch.isfinite(checked)])
     wide = zole_train.left_right_checked("model", left, right, fine, 1.5, 5.0)  # 9 - 4 <= 5
     assert int(torch.isnan(wide).sum()) == 2 * h * 4
+
+
+def test_l1_line_fits_through_outliers_and_falls_back_to_a_scale():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(1, 20, 2000)
+    y = 1.25 * x - 0.8
+    y[:300] = rng.uniform(0, 40, 300)  # 15% of the pairs' pixels wrong: L1 ignores them
+    assert zole_train.l1_line(x, y) == pytest.approx((1.25, -0.8), abs=0.02)
+    assert abs(np.polyfit(x, y, 1)[1] + 0.8) > 0.5  # least squares does not
+    flat = np.full(100, 5.0)  # a fronto-parallel surface: no slope to fit, a scale
+    assert zole_train.l1_line(flat, np.full(100, 6.0)) == pytest.approx((1.2, 0.0))
+    assert zole_train.l1_line(np.zeros(0), np.zeros(0)) == (1.0, 0.0)
+
+
+def _two_plane_pair(height=48, width=128, near=10, far=4, seed=0):
+    """Left view: the right view moved by ``far`` pixels on its left half and ``near`` on
+    its right half; the true disparity map with it."""
+    generator = torch.Generator().manual_seed(seed)
+    right = torch.rand(1, 3, height, width + near, generator=generator) * 255
+    right = torch.nn.functional.avg_pool2d(right, 3, stride=1, padding=1)
+    truth = torch.full((1, 1, height, width), float(far))
+    truth[..., width // 2:] = float(near)
+    columns = torch.arange(width) + near - truth[0, 0, 0].long()
+    left = right[..., columns]
+    return left.contiguous(), right[..., near:].contiguous(), truth
+
+
+def test_sgbm_pseudo_level_maps_d_onto_the_matchers_disparity(monkeypatch):
+    left, right, truth = _two_plane_pair()
+    squeezed = 0.7 * truth + 1.5  # a D that compresses the range: level and spread wrong
+    monkeypatch.setattr(zole_train, "predict_tensor", lambda model, l, r, zoom=1.0: squeezed)
+    d = zole_train.pseudo_ground_truth(None, left, right, 1.5, "sgbm", max_disparity=16)
+    inside = (slice(None), slice(None), slice(8, -8), slice(24, -8))  # off SGBM's search border
+    assert (d - truth)[inside].abs().median() < 0.2
+    assert (squeezed - truth)[inside].abs().median() > 1.0  # the case tests something
+    blank = torch.full_like(left, 128.0)  # SGBM finds nothing on a blank pair: D as it was
+    assert torch.equal(zole_train.sgbm_calibrated(blank, blank, squeezed, 16), squeezed)
 
 
 def test_pseudo_check_runs_and_masks_the_target_term(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
@@ -521,3 +558,23 @@ def test_cli_help_and_user_error(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+    calls = []
+    real = zole_train.sgbm_calibrated
+
+    def spy(left, right, disparity, max_disparity):
+        calls.append((tuple(disparity.shape), max_disparity))
+        return real(left, right, disparity, max_disparity)
+
+    monkeypatch.setattr(zole_train, "sgbm_calibrated", spy)
+    out = tmp_path / "sgbm"
+    train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--pseudo-level", "sgbm",
+                              "--target-fraction", "0.5", "--proxy-max-disparity", "16")),
+               argv=["test"], progress=False)
+    assert calls and all(max_disparity == 16 for _, max_disparity in calls)
+    assert json.loads((out / "config.json").read_text())["zole"]["pseudo_level"] == "sgbm"
+    losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+              if "loss" in row]
+    assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)

@@ -43,10 +43,13 @@ import sys
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Tuple
 
+import numpy as np
 import torch
 
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.baselines.ad_census import left_right_consistency
+from zole.baselines.predictor import to_bgr_uint8
+from zole.baselines.sgbm import sgbm_disparity
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
@@ -83,7 +86,7 @@ class ZoleRun(RunOptions):
     num_synthetic: Optional[int] = field(default=None, metadata={"help": "synthetic training pairs"})
     num_val: Optional[int] = field(default=None, metadata={"help": "validation pairs"})
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
-    proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels"})
+    proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm: StereoSGBM's"})
     batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
     preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
@@ -267,8 +270,58 @@ def photometric_level(left: torch.Tensor, right: torch.Tensor, disparity: torch.
     return torch.tensor(best, dtype=disparity.dtype, device=disparity.device).view(-1, 1, 1, 1)
 
 
+# --pseudo-level sgbm fits D to StereoSGBM only where SGBM gives at least this share of a
+# crop's pixels (LR-checked, speckle-filtered); elsewhere D is kept as eq. (1) gives it.
+SGBM_MIN_COVERAGE = 0.05
+
+
+def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20) -> Tuple[float, float]:
+    """(a, b) that minimise sum |a x + b - y| (1-D arrays), by iteratively reweighted least
+    squares (weights 1 / max(|residual|, 0.05)). Where x spreads by less than 0.5 (its standard
+    deviation: a fronto-parallel surface, no slope to fit) the line goes through the origin,
+    a = median(y / x) over x > 0, b = 0; (1, 0) where there is nothing to fit."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.size == 0:
+        return 1.0, 0.0
+    if x.std() < 0.5:
+        positive = x > 0
+        return (float(np.median(y[positive] / x[positive])) if positive.any() else 1.0), 0.0
+    a, b = 1.0, 0.0
+    for _ in range(iterations):
+        w = 1.0 / np.maximum(np.abs(a * x + b - y), 0.05)
+        sw, sx, sy = w.sum(), (w * x).sum(), (w * y).sum()
+        sxx, sxy = (w * x * x).sum(), (w * x * y).sum()
+        det = sw * sxx - sx * sx
+        if not det > 0:
+            break
+        a, b = (sw * sxy - sx * sy) / det, (sxx * sy - sx * sxy) / det
+    return float(a), float(b)
+
+
+def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor,
+                    max_disparity: int) -> torch.Tensor:
+    """``disparity`` (D, B x 1 x H x W, the left view's, positive) mapped per pair by the line
+    a D + b that fits StereoSGBM's disparity of the same pair best in L1 (``l1_line``) on the
+    pixels where SGBM has one (``sgbm_disparity`` with ``max_disparity``: its left-right check,
+    uniqueness and speckle filter). A pair where SGBM covers less than ``SGBM_MIN_COVERAGE``
+    of the pixels, or whose fit is not increasing, keeps D. The classical matcher has no
+    learnt prior, so it gives each pair's disparity level and spread; D gives the dense
+    structure. No ground truth."""
+    mapped = []
+    for d, l, r in zip(disparity, to_bgr_uint8(left, "left"), to_bgr_uint8(right, "right")):
+        matched = sgbm_disparity(l, r, max_disparity=max_disparity)
+        has = np.isfinite(matched) & (matched > 0)
+        a, b = 1.0, 0.0
+        if has.mean() >= SGBM_MIN_COVERAGE:
+            a, b = l1_line(d[0].detach().cpu().numpy()[has], matched[has])
+            if not a > 0:
+                a, b = 1.0, 0.0
+        mapped.append(d * a + b)
+    return torch.stack(mapped)
+
+
 def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: float,
-                        level: str = "zoomed") -> torch.Tensor:
+                        level: str = "zoomed", max_disparity: int = 64) -> torch.Tensor:
     """The zoomed pseudo ground truth D of eq. (1), B x 1 x H x W, without gradient.
 
     ``level`` "zoomed": eq. (1) as printed. "unzoomed": each pair's D multiplied by
@@ -285,12 +338,21 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     map under them, and on the phone pairs the warp's PSNR halves D's per-pair level error
     (median 0.095 -> 0.050 on 48 training pairs). Measured: it slows the decline in all three
     batch seeds but does not stop it.
+
+    "sgbm": D mapped per pair by ``sgbm_calibrated`` to StereoSGBM's disparity (search range
+    ``max_disparity``): the level and the spread from a matcher with no learnt prior, the
+    structure from the zoom. The reason to try it: on 32 phone training pairs the per-pair
+    level error (median) of D at r = 1.5 falls from 0.051 to 0.012 and its 3-px error from
+    4.0% to 2.7%, where the photometric level only halves the former (docs/RESULTS.md,
+    "D's level from StereoSGBM").
     """
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
     fine = predict_tensor(model, left, right, zoom=zoom)
     if level == "photometric":
         return fine * photometric_level(left, right, fine)
+    if level == "sgbm":
+        return sgbm_calibrated(left, right, fine, max_disparity)
     if level == "zoomed" or zoom == 1:
         return fine
     plain = predict_tensor(model, left, right).mean(dim=(1, 2, 3), keepdim=True)
@@ -301,7 +363,8 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
 
 
 def left_right_checked(model, left: torch.Tensor, right: torch.Tensor, fine: torch.Tensor,
-                       zoom: float, threshold: float, level: str = "zoomed") -> torch.Tensor:
+                       zoom: float, threshold: float, level: str = "zoomed",
+                       max_disparity: int = 64) -> torch.Tensor:
     """``fine`` (the left view's D, B x 1 x H x W) with NaN where it fails a left-right check.
 
     The right view's D is eq. (1) on the mirrored, swapped pair (flip(right), flip(left)), whose
@@ -311,7 +374,8 @@ def left_right_checked(model, left: torch.Tensor, right: torch.Tensor, fine: tor
     proxy). Occluded pixels and mismatches fail, which is where the zoomed D is most often
     wrong; the L1 (``WeightedL1Loss``) ignores NaN targets.
     """
-    mirrored = pseudo_ground_truth(model, right.flip(-1), left.flip(-1), zoom, level).flip(-1)
+    mirrored = pseudo_ground_truth(model, right.flip(-1), left.flip(-1), zoom, level,
+                                   max_disparity).flip(-1)
     keep = torch.stack([torch.from_numpy(left_right_consistency(d[0].cpu().numpy(), m[0].cpu().numpy(),
                                                                 threshold))
                         for d, m in zip(fine, mirrored)]).unsqueeze(1).to(fine.device)
@@ -341,14 +405,15 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         elif cfg.mode != "dispnetc-80" and bool(is_target.any()):
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
             fine = pseudo_ground_truth(teacher.at(iteration), left[is_target], right[is_target],
-                                       cfg.zoom, cfg.pseudo_level)
+                                       cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity)
             if not all_finite([fine]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
             # the graph Laplacians are built from the whole D; the L1 sees only checked pixels
             guide = fine
             if cfg.pseudo_check > 0 and diverged is None:
                 fine = left_right_checked(teacher.at(iteration), left[is_target], right[is_target],
-                                          fine, cfg.zoom, cfg.pseudo_check, cfg.pseudo_level)
+                                          fine, cfg.zoom, cfg.pseudo_check, cfg.pseudo_level,
+                                          run.proxy_max_disparity)
             target[is_target] = fine
         model.train()
         predictions = ddp_model(model.preprocess(left, "left"), model.preprocess(right, "right"))
@@ -432,5 +497,6 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
            "resolve_run", "train_zole", "make_step", "pseudo_ground_truth", "left_right_checked",
-           "photometric_level", "PHOTOMETRIC_SCALES",
+           "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated", "l1_line",
+           "SGBM_MIN_COVERAGE",
            "ZoomTeacher"]
