@@ -389,6 +389,28 @@ def test_zoom_teacher_keeps_its_copy_for_every_iterations_and_round_trips(tiny_c
     assert restored.at(2).conv1.weight.equal(start["conv1.weight"])
     with pytest.raises(ValueError, match="teacher_every"):
         ZoomTeacher(model, 0)
+    late = ZoomTeacher(model, 3)
+    block_0 = late.at(0)
+    block_1 = late.at(4)  # iteration 3 never asked (a resume at 4): the copy is taken at 4
+    assert block_1 is not block_0 and late.taken_at == 4
+    assert late.at(5) is block_1 and late.taken_at == 4
+
+
+def test_the_teacher_is_refreshed_on_schedule_whatever_the_batches_hold(tiny_checkpoint, tiny_args,
+                                                                        tmp_path, monkeypatch):
+    # a mix where most batches hold no target pair: the refresh must not wait for one
+    taken = []
+    real = ZoomTeacher._take
+
+    def spy(self, iteration):
+        taken.append(iteration)
+        real(self, iteration)
+
+    monkeypatch.setattr(ZoomTeacher, "_take", spy)
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out", "--iterations", "9",
+                         "--teacher-every", "3", "--target-fraction", "0.05"))
+    train_zole(run, argv=["test"], progress=False)
+    assert taken == [0, 3, 6]
 
 
 @pytest.mark.parametrize("mode", ["zole", "zole-s", "dispnetc-80", "tonioni"])

@@ -229,7 +229,10 @@ class ZoomTeacher:
         """The network that computes D at ``iteration``."""
         if self.every == 1:
             return self.model
-        if self.copy is None or (iteration % self.every == 0 and self.taken_at != iteration):
+        # A new copy in each block of N iterations: the step calls this at every iteration
+        # (``make_step``), so the copy is taken at 0, N, 2N, ...; a block whose first
+        # iteration was skipped (a resume inside it) takes its copy at its first call.
+        if self.copy is None or iteration // self.every != self.taken_at // self.every:
             self._take(iteration)
         return self.copy
 
@@ -394,6 +397,10 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
     device = dist_info.device
 
     def step(iteration):
+        if cfg.mode in ("zole", "zole-s"):
+            # every iteration, target pairs in the batch or not: the teacher's copy is taken
+            # at the first iteration of its block, not at the next batch that needs D
+            teacher.at(iteration)
         batch = stream.batch(iteration)
         left, right = batch["left"].to(device), batch["right"].to(device)
         is_target = (~batch["is_synthetic"]).to(device)
