@@ -510,8 +510,10 @@ def test_overwrite_starts_the_folder_afresh(tiny_checkpoint, tiny_args, tmp_path
 def test_a_huge_learning_rate_ends_in_the_divergence_message(tiny_checkpoint, tiny_args, tmp_path):
     # it used to end in "GraphLaplacian: fine contains NaN or inf"
     run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "4", "--lr", "1e6"))
-    with pytest.raises(TrainingDiverged, match="^training diverged at iteration 1: the zoomed pseudo "
-                                               "ground truth D \\(eq. 1\\) became NaN or inf"):
+    # which value turns NaN first depends on when the teacher's copy was taken (now at the
+    # first iteration, before the step that blows the weights up): the weights here
+    with pytest.raises(TrainingDiverged, match="^training diverged at iteration 1: the weights "
+                                               "\\(in this iteration's optimizer step\\) became NaN or inf"):
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "last.pt").exists()  # no checkpoint of the diverged weights
 
