@@ -103,7 +103,10 @@ class ZoleConfig:
     # weights (1, Algorithm 1 as printed) target-only self-training collapses on the phone
     # domain (mean disparity 0.68x in 30 iterations at r = 1.5, the shipped model), with D's
     # weights fixed it does not (1.07x, EPE 1.84 -> 1.51); make demo on the previous model:
-    # best.pt 3-px error -25.7% against -12.3% as printed
+    # best.pt 3-px error -25.7% against -12.3% as printed. Those runs predate the fix of the
+    # refresh (ZoomTeacher took its copy only at block starts that drew target crops); after it,
+    # a teacher fixed for the whole run ends better than refreshes every 60 with batch seeds 0
+    # and 1 (docs/RESULTS.md, "D's level from StereoSGBM"), and the default awaits more runs.
     teacher_every: int = field(default=60, metadata={
         "help": "iterations between refreshes of the weights that compute the zoomed pseudo "
                 "ground truth D (eq. 1): 1 is Algorithm 1 as printed (D from the current "
