@@ -48,8 +48,7 @@ import torch
 
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.baselines.ad_census import left_right_consistency
-from zole.baselines.predictor import to_bgr_uint8
-from zole.baselines.sgbm import sgbm_disparity
+from zole.baselines.predictor import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
@@ -305,14 +304,14 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
                     max_disparity: int) -> torch.Tensor:
     """``disparity`` (D, B x 1 x H x W, the left view's, positive) mapped per pair by the line
     a D + b that fits StereoSGBM's disparity of the same pair best in L1 (``l1_line``) on the
-    pixels where SGBM has one (``sgbm_disparity`` with ``max_disparity``: its left-right check,
-    uniqueness and speckle filter). A pair where SGBM covers less than ``SGBM_MIN_COVERAGE``
+    pixels where SGBM has one (``baseline_predictor("sgbm")`` with ``max_disparity``, invalid
+    pixels NaN: its left-right check, uniqueness and speckle filter). A pair where SGBM covers less than ``SGBM_MIN_COVERAGE``
     of the pixels, or whose fit is not increasing, keeps D. The classical matcher has no
     learnt prior, so it gives each pair's disparity level and spread; D gives the dense
     structure. No ground truth."""
+    sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
     mapped = []
-    for d, l, r in zip(disparity, to_bgr_uint8(left, "left"), to_bgr_uint8(right, "right")):
-        matched = sgbm_disparity(l, r, max_disparity=max_disparity)
+    for d, matched in zip(disparity, sgbm(left, right)[:, 0].numpy()):
         has = np.isfinite(matched) & (matched > 0)
         a, b = 1.0, 0.0
         if has.mean() >= SGBM_MIN_COVERAGE:
@@ -396,11 +395,12 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
     graph = dataclasses.asdict(cfg.graph)
     device = dist_info.device
 
+    uses_d = cfg.mode in ("zole", "zole-s")
+
     def step(iteration):
-        if cfg.mode in ("zole", "zole-s"):
-            # every iteration, target pairs in the batch or not: the teacher's copy is taken
-            # at the first iteration of its block, not at the next batch that needs D
-            teacher.at(iteration)
+        # Asked at every iteration, target pairs in the batch or not, so that the teacher's
+        # copy is taken at the first iteration of its block, not at the next batch needing D.
+        d_weights = teacher.at(iteration) if uses_d else None
         batch = stream.batch(iteration)
         left, right = batch["left"].to(device), batch["right"].to(device)
         is_target = (~batch["is_synthetic"]).to(device)
@@ -409,16 +409,16 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         guide = None
         if cfg.mode == "tonioni" and "proxy" in batch:
             target[is_target] = batch["proxy"].to(device)[is_target]
-        elif cfg.mode != "dispnetc-80" and bool(is_target.any()):
+        elif uses_d and bool(is_target.any()):
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
-            fine = pseudo_ground_truth(teacher.at(iteration), left[is_target], right[is_target],
+            fine = pseudo_ground_truth(d_weights, left[is_target], right[is_target],
                                        cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity)
             if not all_finite([fine]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
             # the graph Laplacians are built from the whole D; the L1 sees only checked pixels
             guide = fine
             if cfg.pseudo_check > 0 and diverged is None:
-                fine = left_right_checked(teacher.at(iteration), left[is_target], right[is_target],
+                fine = left_right_checked(d_weights, left[is_target], right[is_target],
                                           fine, cfg.zoom, cfg.pseudo_check, cfg.pseudo_level,
                                           run.proxy_max_disparity)
             target[is_target] = fine
