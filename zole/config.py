@@ -99,19 +99,19 @@ class ZoleConfig:
         "help": "pixel: graph_weight x the mean of s^T L s over patches divided by the patch's "
                 "pixel count, the balance of eq. (4) with the per-pixel L1; patch: without the "
                 "division (the literal 1.5 x GraphLaplacianLayer, 400x stronger)"})
-    # 60 is the default by measurement (README, "The premise check"): with D from the current
-    # weights (1, Algorithm 1 as printed) target-only self-training collapses on the phone
-    # domain (mean disparity 0.68x in 30 iterations at r = 1.5, the shipped model), with D's
-    # weights fixed it does not (1.07x, EPE 1.84 -> 1.51); make demo on the previous model:
-    # best.pt 3-px error -25.7% against -12.3% as printed. Those runs predate the fix of the
-    # refresh (ZoomTeacher took its copy only at block starts that drew target crops); after it,
-    # a teacher fixed for the whole run ends better than refreshes every 60 with batch seeds 0
-    # and 1 (docs/RESULTS.md, "D's level from StereoSGBM"), and the default awaits more runs.
-    teacher_every: int = field(default=60, metadata={
+    # 0 (never refreshed: D from the start model all run) is the default by measurement
+    # (docs/RESULTS.md, "The teacher's refresh"): with D from the current weights (1,
+    # Algorithm 1 as printed) target-only self-training collapses on the phone domain (mean
+    # disparity 0.68x in 30 iterations at r = 1.5), with D's weights fixed it does not (1.07x);
+    # in make demo's run with batch seeds 0, 1 and 2, refreshes every 60 iterations walk the
+    # student down with D (phone 3-px at 360: 28.7%, 24.1%, 29.4%) where D from the start
+    # model ends at 16.1%, 19.5%, 20.2%, with a higher validation PSNR at every seed.
+    teacher_every: int = field(default=0, metadata={
         "help": "iterations between refreshes of the weights that compute the zoomed pseudo "
                 "ground truth D (eq. 1): 1 is Algorithm 1 as printed (D from the current "
                 "weights, every iteration); N > 1 keeps D's weights Theta(k) fixed for N "
-                "iterations, eq. (3)'s iteration k solved by N steps"})
+                "iterations, eq. (3)'s iteration k solved by N steps; 0 never refreshes them "
+                "(D from the start model for the whole run)"})
     pseudo_level: str = field(default="zoomed", metadata={
         "choices": PSEUDO_LEVELS,
         "help": "zoomed: D as eq. (1) gives it; unzoomed: D multiplied, per pair, by mean(S) / "

@@ -225,7 +225,7 @@ def test_tool_checks_both_embedded_domains(tiny_checkpoint, tmp_path, capsys):
         level = zoom["d"]["pair_level_mean"]  # None: inf, a pair with no positive mean
         assert level is None or level >= 0.0
         assert [(d["teacher_every"], d["zoom"]) for d in entry["drift"]] == [
-            (1, 1.0), (1, 1.5), (60, 1.0), (60, 1.5)]  # Algorithm 1 as printed, the default
+            (1, 1.0), (1, 1.5), (0, 1.0), (0, 1.5)]  # Algorithm 1 as printed, the default
         assert all(d["iterations"] == 2 and d["mean_after"] is not None for d in entry["drift"])
     table = (tmp_path / "premise.md").read_text()
     assert table.count("### Premise check") == 2 and "| D (r = 1.5) |" in table

@@ -388,7 +388,10 @@ def test_zoom_teacher_keeps_its_copy_for_every_iterations_and_round_trips(tiny_c
     restored.load_state_dict(saved)  # a resume at iteration 2 gets the copy of iteration 0
     assert restored.at(2).conv1.weight.equal(start["conv1.weight"])
     with pytest.raises(ValueError, match="teacher_every"):
-        ZoomTeacher(model, 0)
+        ZoomTeacher(model, -1)
+    never = ZoomTeacher(model, 0)  # 0: one copy for the whole run
+    kept = never.at(0)
+    assert all(never.at(it) is kept for it in (1, 59, 60, 10_000)) and never.taken_at == 0
     late = ZoomTeacher(model, 3)
     block_0 = late.at(0)
     block_1 = late.at(4)  # iteration 3 never asked (a resume at 4): the copy is taken at 4
@@ -411,6 +414,11 @@ def test_the_teacher_is_refreshed_on_schedule_whatever_the_batches_hold(tiny_che
                          "--teacher-every", "3", "--target-fraction", "0.05"))
     train_zole(run, argv=["test"], progress=False)
     assert taken == [0, 3, 6]
+    taken.clear()
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "never", "--iterations", "5",
+                         "--teacher-every", "0", "--target-fraction", "0.05"))
+    train_zole(run, argv=["test"], progress=False)
+    assert taken == [0]
 
 
 @pytest.mark.parametrize("mode", ["zole", "zole-s", "dispnetc-80", "tonioni"])

@@ -491,6 +491,8 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 def _teacher_label(drift: DriftResult) -> str:
     if drift.teacher_every == 1:
         return "current (Algorithm 1 as printed)"
+    if drift.teacher_every == 0:
+        return "fixed (never refreshed)"
     if drift.teacher_every >= drift.iterations:
         return f"fixed (refreshed every {drift.teacher_every})"
     return f"refreshed every {drift.teacher_every}"
@@ -580,7 +582,7 @@ class PremiseConfig(ComputeOptions):
     drift_iterations: int = field(default=30, metadata={"help": "self-training iterations per r"})
     drift_batch_size: int = field(default=2, metadata={"help": "crops per self-training iteration"})
     drift_crop: Tuple[int, int] = field(default=(256, 256), metadata={"help": "H W of the self-training crops (multiples of 64)"})
-    drift_teacher_every: Tuple[int, ...] = field(default=(1, ZoleConfig().teacher_every), metadata={"help": "self-training runs per r, one per interval between refreshes of D's weights (1: the current weights, Algorithm 1 as printed; tools/train_zole.py's --teacher-every)"})
+    drift_teacher_every: Tuple[int, ...] = field(default=(1, ZoleConfig().teacher_every), metadata={"help": "self-training runs per r, one per interval between refreshes of D's weights (1: the current weights, Algorithm 1 as printed; 0: never refreshed; tools/train_zole.py's --teacher-every)"})
     drift_lr: float = field(default=PAPER_LR, metadata={"help": "self-training learning rate (the paper's)"})
     output: str = field(default="runs/premise", metadata={"help": "output folder"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -604,8 +606,8 @@ def _check_config(config: PremiseConfig) -> None:
         raise ValueError("--batch-size and --drift-batch-size must be >= 1")
     if config.drift_iterations < 0:
         raise ValueError(f"--drift-iterations must be >= 0, got {config.drift_iterations}")
-    if not config.drift_teacher_every or min(config.drift_teacher_every) < 1:
-        raise ValueError(f"--drift-teacher-every: give intervals >= 1, got "
+    if not config.drift_teacher_every or min(config.drift_teacher_every) < 0:
+        raise ValueError(f"--drift-teacher-every: give intervals >= 0 (0: never refreshed), got "
                          f"{' '.join(map(str, config.drift_teacher_every)) or 'none'}")
     if not (math.isfinite(config.drift_lr) and config.drift_lr >= 0):
         raise ValueError(f"--drift-lr must be >= 0, got {config.drift_lr}")

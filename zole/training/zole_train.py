@@ -8,9 +8,10 @@ batch:
 
 - the zoomed pseudo ground truth, eq. (1): D = (1/r) down_r(S(up_r(P); Theta(k))), computed
   without gradient (``zole.inference.predict_tensor(..., zoom=r)``) by the weights Theta(k) of
-  ``ZoomTeacher``: a copy refreshed every --teacher-every 60 iterations by default (eq. (3)'s
-  iteration k solved by 60 steps), or the current weights with --teacher-every 1, Algorithm 1
-  as printed, which collapses on the phone domain (the README says how that was measured);
+  ``ZoomTeacher``: by default (--teacher-every 0) a copy of the start model kept for the whole
+  run; --teacher-every N refreshes the copy every N iterations (eq. (3)'s iteration k solved
+  by N steps), --teacher-every 1 uses the current weights, Algorithm 1 as printed, which
+  collapses on the phone domain (the README says how both were measured);
 - with --pseudo-check T > 0 (off by default), D only where it passes a T-pixel left-right
   check against the right view's D (``left_right_checked``); the L1 ignores the other pixels;
 - the current estimate S(P; Theta(k)) is the training forward itself, detached;
@@ -123,7 +124,7 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--graph-normalization must be one of {', '.join(GRAPH_NORMALIZATIONS)}, "
                         f"got {cfg.graph_normalization!r}")
     for flag, value, least in (("--iterations", cfg.iterations, 1), ("--batch-size", cfg.batch_size, 1),
-                               ("--teacher-every", cfg.teacher_every, 1),
+                               ("--teacher-every", cfg.teacher_every, 0),
                                ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0),
                                ("--seed", run.seed, 0),
                                ("--batch-seed", 0 if run.batch_seed is None else run.batch_seed, 0)):
@@ -203,15 +204,17 @@ class ZoomTeacher:
 
     ``every`` 1: the current weights, Algorithm 1 as printed. ``every`` N > 1: a copy of the
     weights taken at iterations 0, N, 2N, ... and kept for the N iterations that follow, so
-    that each block of N steps solves eq. (3)'s problem for one Theta(k). With D from the
+    that each block of N steps solves eq. (3)'s problem for one Theta(k). ``every`` 0: one
+    copy, taken at the first iteration and kept for the whole run (Theta(0), the start model,
+    unless the run resumes one). With D from the
     current weights, the network chases its own shrinking output: ``tools/check_premise.py``'s
     drift test measures that collapse and its absence with a fixed copy. The copy is part of
     last.pt's training state (``state_dict``), so a resume is exact.
     """
 
     def __init__(self, model: torch.nn.Module, every: int):
-        if every < 1:
-            raise ValueError(f"teacher_every must be >= 1, got {every}")
+        if every < 0:
+            raise ValueError(f"teacher_every must be >= 0 (0: never refreshed), got {every}")
         self.model, self.every = model, int(every)
         self.copy: Optional[torch.nn.Module] = None
         self.taken_at: Optional[int] = None
@@ -231,7 +234,7 @@ class ZoomTeacher:
         # A new copy in each block of N iterations: the step calls this at every iteration
         # (``make_step``), so the copy is taken at 0, N, 2N, ...; a block whose first
         # iteration was skipped (a resume inside it) takes its copy at its first call.
-        if self.copy is None or iteration // self.every != self.taken_at // self.every:
+        if self.copy is None or (self.every and iteration // self.every != self.taken_at // self.every):
             self._take(iteration)
         return self.copy
 
