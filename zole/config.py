@@ -141,5 +141,10 @@ class ZoleConfig:
     test_scale: float = field(default=PAPER_TEST_SCALE, metadata={
         "help": "validation and test pairs are fed to the network at this times their size "
                 "(the paper: 768 -> 1024 = 4/3; then adapted to a multiple of 64)"})
+    target_scale: float = field(default=1.0, metadata={
+        "help": "target training pairs are resized by this factor before the crops are drawn "
+                "(1: as they are, the paper; 1.333 = --test-scale trains the target term at "
+                "the scale at which validation and testing feed the network; not in the paper, "
+                "measured in docs/RESULTS.md)"})
     graph: GraphConfig = field(default_factory=GraphConfig)
     solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))

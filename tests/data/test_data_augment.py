@@ -125,3 +125,21 @@ def test_identical_batches_whatever_the_number_of_workers():
         assert one["names"] == two["names"]
         for key in ("left", "right", "disp"):
             assert torch.equal(one[key].nan_to_num(-1), two[key].nan_to_num(-1))
+
+
+def test_rescale_resizes_the_views_as_the_deploy_pipeline_and_the_disparity_in_pixels():
+    from zole.data import Rescale
+    from zole.zoom import resample
+    dataset = CoordinateStereo(count=2, height=20, width=30)
+    sample, scaled = dataset[1], Rescale(dataset, 1.5)[1]
+    assert scaled["left"].shape == (30, 45, 3) and scaled["left"].dtype == np.uint8
+    expected = resample(sample["left"].transpose(2, 0, 1).astype(np.float32), (30, 45))
+    assert np.array_equal(scaled["left"], np.clip(np.rint(expected.transpose(1, 2, 0)), 0, 255))
+    # a constant disparity of 2 px stays constant and becomes 3 px at 1.5 x
+    flat = make_sample(sample["left"], sample["right"], np.full((20, 30), 2.0, np.float32), "flat", "target")
+    assert np.allclose(Rescale([flat], 1.5)[0]["disp"], 3.0)
+    no_truth = make_sample(sample["left"], sample["right"], None, "hidden", "target")
+    assert Rescale([no_truth], 0.5)[0]["disp"] is None and Rescale([no_truth], 0.5)[0]["left"].shape == (10, 15, 3)
+    assert Rescale(dataset, 1.0)[0] is not None and len(Rescale(dataset, 2.0)) == 2
+    with pytest.raises(ValueError, match="factor must be > 0"):
+        Rescale(dataset, 0.0)

@@ -143,6 +143,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--pseudo-check", "nan"], "--pseudo-check must be >= 0 (0: off), got nan"),
     (["--device", "bogus"], "--device bogus: not a device"),
     (["--resume", "--overwrite"], "--resume and --overwrite"),
+    (["--target-scale", "0"], "--target-scale must be > 0, got 0.0"),
+    (["--target-scale", "0.5"], "--crop 64 64 is larger than the target pairs at --target-scale 0.5 (48 x 64)"),
 ])
 def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
     out = tmp_path / "out"
@@ -610,3 +612,27 @@ def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_
     losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
               if "loss" in row]
     assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
+
+
+def test_target_scale_trains_on_the_target_pairs_resized(tiny_checkpoint, tiny_args, tmp_path,
+                                                         monkeypatch):
+    # the target term sees crops of the pairs at 1.5 x 96 x 128 = 144 x 192, the synthetic
+    # pairs stay as they are
+    seen = []
+    real = zole_train.pseudo_ground_truth
+
+    def spy(model, left, right, *args, **kwargs):
+        seen.append(tuple(left.shape[-2:]))
+        return real(model, left, right, *args, **kwargs)
+
+    monkeypatch.setattr(zole_train, "pseudo_ground_truth", spy)
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out", "--iterations", "2",
+                         "--target-scale", "1.5", "--target-fraction", "0.5"))
+    train, _, _ = zole_train._datasets(run)
+    sizes = {(train[i]["domain"], train[i]["left"].shape[:2]) for i in range(len(train))}
+    assert sizes == {("target", (64, 64)), ("synthetic", (64, 64))}
+    inner = train.target.dataset.dataset  # RandomCrop(InMemoryCache(Rescale(phone)))
+    assert inner[0]["left"].shape == (144, 192, 3)
+    train_zole(run, argv=["test"], progress=False)
+    assert seen and all(size == (64, 64) for size in seen)
+    assert json.loads((tmp_path / "out" / "config.json").read_text())["zole"]["target_scale"] == 1.5

@@ -16,6 +16,7 @@ batches of torch tensors.
 ``phone_folder``           :class:`PhoneFolder`
 ``middlebury``             :class:`Middlebury`
 ``crops``, ``augment``     :class:`RandomCrop`, :class:`CenterCrop`, :class:`SyntheticAugment`
+``rescale``                :class:`Rescale` (every pair resized by one factor)
 ``mixed``                  :class:`MixedStereo` (the shuffled list of Algorithm 1)
 ``io``                     PFM, KITTI PNG, .npy, images, colourised disparity
 =========================  ============================================================
@@ -34,13 +35,14 @@ from .mixed import MixedStereo
 from .phone import PhoneStereo
 from .phone_camera import PhoneCamera
 from .phone_folder import PhoneFolder
+from .rescale import Rescale
 from .sample import DOMAIN_SYNTHETIC, DOMAIN_TARGET, DOMAINS, make_sample
 from .synthetic import SyntheticStereo, flyingthings3d_80_threshold
 
 __all__ = [
     "CenterCrop", "DOMAINS", "InMemoryCache", "DOMAIN_SYNTHETIC", "DOMAIN_TARGET", "FlyingThings3D", "KITTI2015",
     "KITTIObject", "Middlebury", "MixedStereo", "PhoneCamera", "PhoneFolder",
-    "PhoneStereo", "RandomCrop", "SyntheticAugment", "SyntheticStereo", "collate_stereo",
+    "PhoneStereo", "RandomCrop", "Rescale", "SyntheticAugment", "SyntheticStereo", "collate_stereo",
     "colorize_disparity", "export_flyingthings3d", "flyingthings3d_80_threshold", "make_sample",
     "read_disparity", "read_image", "read_kitti_disparity", "read_pair",
     "read_pfm", "write_disparity", "write_disparity_png", "write_image", "write_kitti_disparity",

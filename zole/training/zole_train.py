@@ -53,7 +53,7 @@ from zole.baselines.predictor import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
 from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
-from zole.data import InMemoryCache, MixedStereo, RandomCrop, SyntheticAugment
+from zole.data import InMemoryCache, MixedStereo, RandomCrop, Rescale, SyntheticAugment
 from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
@@ -147,8 +147,9 @@ def _check(run: ZoleRun) -> None:
             fraction_block(cfg.target_fraction)  # raises unless 0 < F < 1
         except ValueError as error:  # it names its argument; the user knows the flag
             raise UserError(f"--{str(error).replace('target_fraction', 'target-fraction', 1)}") from None
-    if not (math.isfinite(cfg.test_scale) and cfg.test_scale > 0):
-        raise UserError(f"--test-scale must be > 0, got {cfg.test_scale}")
+    for flag, value in (("--test-scale", cfg.test_scale), ("--target-scale", cfg.target_scale)):
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"{flag} must be > 0, got {value}")
     if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
         raise UserError(f"--pseudo-check must be >= 0 (0: off), got {cfg.pseudo_check}")
     for size in cfg.crop:
@@ -157,6 +158,10 @@ def _check(run: ZoleRun) -> None:
     if any(c > s for c, s in zip(cfg.crop, run.image_size)) and run.target in ("phone",):
         raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]} is larger than --image-size "
                         f"{run.image_size[0]} {run.image_size[1]}")
+    scaled = [round(s * cfg.target_scale) for s in run.image_size]
+    if any(c > s for c, s in zip(cfg.crop, scaled)) and run.target in ("phone",):
+        raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]} is larger than the target pairs at "
+                        f"--target-scale {cfg.target_scale:g} ({scaled[0]} x {scaled[1]})")
 
 
 def _warn(run: ZoleRun) -> None:
@@ -182,6 +187,8 @@ def _datasets(run: ZoleRun):
     else:
         target = make_dataset(run.target, "train", run.target_root, run.num_target, run.image_size,
                               run.seed, domain="target", hide_ground_truth=True)
+        if cfg.target_scale != 1.0:
+            target = Rescale(target, cfg.target_scale)
         if cfg.mode == "tonioni":
             target = ProxyDisparity(target, run.proxy_max_disparity)
         target = RandomCrop(InMemoryCache(target), cfg.crop, seed=draws + 1)
