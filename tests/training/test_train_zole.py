@@ -59,7 +59,7 @@ def test_defaults_are_the_papers():
 
 
 def test_the_preset_is_cpu_unless_paper_is_asked_for():
-    # any flag at all used to switch to the paper's values; `make demo` gives none
+    # any flag at all used to switch to the paper's values; `make demo` gives no --preset
     for argv in ([], ["--seed", "1"], ["--mode", "zole-s", "--lr", "1e-4"]):
         run = _run(argv)
         assert run.preset == "cpu" and run == dataclasses.replace(
