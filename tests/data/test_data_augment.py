@@ -140,6 +140,8 @@ def test_rescale_resizes_the_views_as_the_deploy_pipeline_and_the_disparity_in_p
     assert np.allclose(Rescale([flat], 1.5)[0]["disp"], 3.0)
     no_truth = make_sample(sample["left"], sample["right"], None, "hidden", "target")
     assert Rescale([no_truth], 0.5)[0]["disp"] is None and Rescale([no_truth], 0.5)[0]["left"].shape == (10, 15, 3)
-    assert Rescale(dataset, 1.0)[0] is not None and len(Rescale(dataset, 2.0)) == 2
+    same = Rescale(dataset, 1.0)[1]  # factor 1: every array as it was
+    assert all(np.array_equal(same[k], sample[k], equal_nan=True) for k in ("left", "right", "disp"))
+    assert len(Rescale(dataset, 2.0)) == 2
     with pytest.raises(ValueError, match="factor must be > 0"):
         Rescale(dataset, 0.0)

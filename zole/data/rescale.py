@@ -28,8 +28,6 @@ class Rescale(DatasetWrapper):
 
     def __getitem__(self, index: int) -> dict:
         sample = self.dataset[index]
-        if self.factor == 1.0:
-            return sample
         height, width = sample["left"].shape[:2]
         size = zoomed_size(height, width, self.factor)
         out = dict(sample)

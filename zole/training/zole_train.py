@@ -315,8 +315,8 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
     """``disparity`` (D, B x 1 x H x W, the left view's, positive) mapped per pair by the line
     a D + b that fits StereoSGBM's disparity of the same pair best in L1 (``l1_line``) on the
     pixels where SGBM has one (``baseline_predictor("sgbm")`` with ``max_disparity``, invalid
-    pixels NaN: its left-right check, uniqueness and speckle filter). A pair where SGBM covers less than ``SGBM_MIN_COVERAGE``
-    of the pixels, or whose fit is not increasing, keeps D. The classical matcher has no
+    pixels NaN: its left-right check, uniqueness and speckle filter). A pair where SGBM covers
+    less than ``SGBM_MIN_COVERAGE`` of the pixels, or whose fit is not increasing, keeps D. The classical matcher has no
     learnt prior, so it gives each pair's disparity level and spread; D gives the dense
     structure. No ground truth."""
     sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
