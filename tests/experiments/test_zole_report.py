@@ -6,8 +6,9 @@ import pytest
 
 from zole.cli import add_dataclass_arguments
 from zole.experiments import zole_report
-from zole.experiments.zole_report import (SGBM, START, adaptation_report, best_iteration, train_and_report,
-                                       row_labels, with_changes)
+from zole.experiments.zole_report import (SGBM, START, TRUTH, adaptation_report, best_iteration,
+                                          ground_truth_photometric, train_and_report, row_labels,
+                                          with_changes)
 from zole.training.zole_train import ZoleRun, resolve_run
 
 
@@ -15,7 +16,8 @@ def _fake_results():
     target = {START: {"pairs": 24, "psnr": 20.0, "ssim": 0.80, "epe": 2.0, "3px": 0.20},
               "ZOLE best.pt": {"pairs": 24, "psnr": 21.5, "ssim": 0.85, "epe": 1.5, "3px": 0.15},
               "ZOLE last.pt": {"pairs": 24, "psnr": 19.0, "ssim": 0.78, "epe": 2.2, "3px": 0.25},
-              SGBM: {"pairs": 24, "psnr": 18.0, "ssim": 0.70, "epe": 3.0, "3px": 0.30}}
+              SGBM: {"pairs": 24, "psnr": 18.0, "ssim": 0.70, "epe": 3.0, "3px": 0.30},
+              TRUTH: {"pairs": 24, "psnr": 22.5, "ssim": 0.90}}
     source = {START: {"pairs": 24, "epe": 1.0, "3px": 0.10},
               "ZOLE best.pt": {"pairs": 24, "epe": 1.02, "3px": 0.104},
               "ZOLE last.pt": {"pairs": 24, "epe": 1.2, "3px": 0.12}}
@@ -43,6 +45,9 @@ def test_report_tables_come_from_the_numbers():
     assert "| 21.500 | 0.8500 | 1.500 | 15.00% | -25.0% | +1.50 dB |" in row("ZOLE best.pt")
     assert row("ZOLE last.pt").endswith("| 25.00% | +25.0% | -1.00 dB |")
     assert row(SGBM).endswith("| 30.00% | +50.0% | -2.00 dB |")
+    assert row(TRUTH).endswith("| 22.500 | 0.9000 | - | - | - | +2.50 dB |")
+    assert (f"- {TRUTH}: +2.50 dB over the start" in text
+            and "ZOLE best.pt gains +1.50 dB of them" in text)
     assert "### target test (phone), 24 pairs; networks fed at 427x427; SGBM at 320x320" in text
     assert "### synthetic test (synthetic-80), 24 pairs; networks fed at 427x427\n" in text
     # the source split: EPE and 3-px error with their relative change, no SGBM row
@@ -86,11 +91,38 @@ def test_train_and_report_writes_the_table_of_this_run(tiny_checkpoint, tiny_arg
     assert len(evaluated) == 7  # 4 rows on the target split, 3 on the source split
     labels = row_labels("zole")
     target = summary["target"]["rows"]
-    assert list(target) == [labels["start"], labels["best"], labels["last"], SGBM]
+    assert list(target) == [labels["start"], labels["best"], labels["last"], SGBM, TRUTH]
     assert list(summary["source"]["rows"]) == [labels["start"], labels["best"], labels["last"]]
     for name, metrics in zip(target, evaluated[:4]):  # the table holds the evaluated numbers
         assert target[name]["3px"] == pytest.approx(metrics["3px"])
         assert f"| {name} |" in text
     assert target[SGBM]["3px"] != target[labels["start"]]["3px"]
+    assert target[TRUTH]["psnr"] > 0 and "3px" not in target[TRUTH]
     assert "networks fed at 171x128" in text  # 4/3 x 128x96
     assert (tmp_path / "comparison.png").is_file()
+
+
+def test_ground_truth_photometric_scores_the_true_disparity():
+    """A left view that is the right one moved 3 px (and the right one noisy): the truth scores as evaluate
+    scores a predictor that returns it, higher than a disparity off by one; NaN is filled."""
+    import numpy as np
+    import torch
+    from zole.data.sample import DOMAIN_TARGET, make_sample
+    from zole.evaluation import evaluate
+
+    rng = np.random.default_rng(0)
+    pairs, truths = [], []
+    for _ in range(2):
+        scene = rng.uniform(0, 255, (32, 40, 3))
+        left = np.rint(scene[:, :36]).astype(np.uint8)  # left(x) = right(x - 3)
+        right = np.rint(np.clip(scene[:, 3:39] + rng.normal(0, 2.0, (32, 36, 3)), 0, 255)).astype(np.uint8)
+        pairs.append(make_sample(left, right, None, f"pair{len(pairs)}", DOMAIN_TARGET))
+        truth = np.full((32, 36), 3.0, np.float32)
+        truth[5, 10:14] = np.nan  # filled with the row's background, 3
+        truths.append(truth)
+    scores = ground_truth_photometric(pairs, truths)
+    constant = lambda d: (lambda left, right: torch.full((left.shape[0], 1) + left.shape[2:], d))  # noqa: E731
+    assert scores["pairs"] == 2
+    assert scores["psnr"] == pytest.approx(evaluate(constant(3.0), pairs)["psnr"])
+    assert scores["ssim"] == pytest.approx(evaluate(constant(3.0), pairs)["ssim"])
+    assert scores["psnr"] > evaluate(constant(2.0), pairs)["psnr"] + 10

@@ -6,7 +6,10 @@
   started from, ``best.pt`` (the best validation PSNR; it may be the start itself), ``last.pt``
   and OpenCV's StereoSGBM, with PSNR / SSIM of the synthesised left image (the paper's
   criterion) and EPE / 3-px error from the hidden ground truth (evaluation only), plus each
-  row's 3-px error change relative to the start and its PSNR change in dB;
+  row's 3-px error change relative to the start and its PSNR change in dB, and the PSNR / SSIM
+  that the true disparity itself gets (``ground_truth_photometric``): the phone pairs' two
+  cameras differ in exposure, colour, noise and focus, so even the truth synthesises the left
+  view imperfectly, and a matcher that fits the pixel values (StereoSGBM) can score above it;
 - source test split (``--synthetic``'s test pairs): EPE / 3-px error of the three models and
   their change relative to the start (the adaptation should leave the source domain no more
   than ``SOURCE_TOLERANCE`` = 5% relatively worse).
@@ -21,11 +24,14 @@ import math
 import os
 from typing import Dict, Optional, Sequence
 
-from zole.baselines import baseline_predictor
+import torch
+
+from zole.baselines import baseline_predictor, fill_background
 from zole.checkpoint import load_checkpoint
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import make_dataset, make_ground_truth
 from zole.evaluation import evaluate, model_predictor
+from zole.metrics import photometric_metrics
 from zole.report import markdown_table, plot_validation_curve, save_comparison_strip, write_json
 
 from zole.training.zole_train import ZoleRun, train_zole
@@ -33,6 +39,7 @@ from zole.training.zole_train import ZoleRun, train_zole
 MODE_NAMES = {"zole": "ZOLE", "zole-s": "ZOLE-S", "dispnetc-80": "DispNetC-80", "tonioni": "Tonioni-style"}
 START = "shipped model (start)"
 SGBM = "StereoSGBM (OpenCV)"
+TRUTH = "ground truth disparity"
 # The source-domain goal: the adapted model's synthetic 3-px error at most 5% (relative) worse.
 SOURCE_TOLERANCE = 0.05
 TARGET_COLUMNS = ("psnr", "ssim", "epe", "3px")
@@ -42,7 +49,8 @@ SOURCE_COLUMNS = ("epe", "3px")
 def row_labels(mode: str) -> Dict[str, str]:
     """The table's row names: start, best, last (and sgbm)."""
     name = MODE_NAMES.get(mode, mode)
-    return {"start": START, "best": f"{name} best.pt", "last": f"{name} last.pt", "sgbm": SGBM}
+    return {"start": START, "best": f"{name} best.pt", "last": f"{name} last.pt", "sgbm": SGBM,
+            "truth": TRUTH}
 
 
 def test_sets(run: ZoleRun):
@@ -60,6 +68,21 @@ def test_sets(run: ZoleRun):
                                            run.image_size, run.seed))
     sets.append((f"synthetic test ({run.synthetic})", synthetic, None, SOURCE_COLUMNS))
     return sets
+
+
+def ground_truth_photometric(dataset, ground_truth) -> Dict[str, float]:
+    """Mean PSNR / SSIM of the left views synthesised from the right views and the TRUE
+    disparities (``ground_truth[i]``, H x W, NaN invalid: filled with the background value of
+    its row, ``fill_background``, as StereoSGBM's map is), as ``evaluate`` averages them."""
+    psnrs, ssims = [], []
+    for i in range(len(dataset)):
+        batch = collate_stereo([dataset[i]])
+        truth = torch.from_numpy(fill_background(ground_truth[i]))[None, None]
+        photo = photometric_metrics(batch["left"], batch["right"], truth)
+        psnrs.append(photo["psnr"])
+        ssims.append(photo["ssim"])
+    n = len(dataset)
+    return {"pairs": n, "psnr": sum(psnrs) / n if n else math.nan, "ssim": sum(ssims) / n if n else math.nan}
 
 
 def relative_change(value: Optional[float], start: Optional[float]) -> Optional[float]:
@@ -145,6 +168,14 @@ def adaptation_report(target: tuple, source: tuple, mode: str, best_iteration: O
     else:
         text.append(f"- best.pt is not the start: it is the model of iteration {best_iteration} "
                     f"of {iterations}.")
+    truth = target_rows.get(labels["truth"])
+    if truth is not None and truth.get("psnr_db") is not None:
+        gain = target_rows[labels["best"]].get("psnr_db")
+        share = (f"; {labels['best']} gains {gain:+.2f} dB of them" if gain is not None else "")
+        text.append(f"- {labels['truth']}: {truth['psnr_db']:+.2f} dB over the start, the PSNR "
+                    f"gain of a model that matched exactly (the two cameras differ, so even the "
+                    f"truth does not reproduce the left view){share}. A row above the truth fits "
+                    f"pixel values where its disparity is wrong.")
     verdicts = {}
     for which in ("best", "last"):
         change = source_rows[labels[which]].get("3px_rel")
@@ -193,6 +224,8 @@ def train_and_report(run: ZoleRun, argv, report: bool = True) -> int:
     target_rows = {name: evaluate(predict, target, target_gt) for name, predict in predictors.items()}
     target_rows[labels["sgbm"]] = evaluate(
         baseline_predictor("sgbm", max_disparity=run.proxy_max_disparity), target, target_gt)
+    if target_gt is not None:
+        target_rows[labels["truth"]] = ground_truth_photometric(target, target_gt)
     source_rows = {name: evaluate(predict, source) for name, predict in predictors.items()}
     height, width = target[0]["left"].shape[:2]
     fed = f"networks fed at {round(scale * width)}x{round(scale * height)} ({scale:.4g} x {width}x{height})"
@@ -218,4 +251,4 @@ def train_and_report(run: ZoleRun, argv, report: bool = True) -> int:
 
 
 __all__ = ["train_and_report", "test_sets", "adaptation_report", "with_changes", "relative_change",
-           "row_labels", "best_iteration", "SOURCE_TOLERANCE"]
+           "ground_truth_photometric", "row_labels", "best_iteration", "SOURCE_TOLERANCE"]
