@@ -16,16 +16,17 @@ $(STAMP): requirements.txt setup.py zole/commands.py
 	$(PY) -m pip install -q --no-build-isolation --no-deps -e .
 	touch $(STAMP)
 
-# make demo's two changes to Algorithm 1 (README, "make demo"): each target crop's D mapped to
-# StereoSGBM's level and spread (searching 48 px: the 4/3 pairs' disparities), and the target
-# pairs resized to the scale at which validation and testing feed the network (320 -> 427).
-DEMO_FLAGS ?= --pseudo-level sgbm --target-scale 1.3333 --proxy-max-disparity 48
+# make demo runs the demo preset: the cpu preset with two changes to Algorithm 1
+# (zole/training/presets.py, README "make demo"): each target crop's D mapped to StereoSGBM's
+# level and spread, and the target pairs resized to the scale at which validation and testing
+# feed the network (320 -> 427). `make demo DEMO_PRESET=cpu` runs Algorithm 1 as published.
+DEMO_PRESET ?= demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
 demo: $(STAMP)
-	$(PY) tools/train_zole.py --overwrite $(DEMO_FLAGS)
+	$(PY) tools/train_zole.py --overwrite --preset $(DEMO_PRESET)
 	$(PY) tools/export_onnx.py --checkpoint runs/zole/best.pt --output runs/zole/zole.onnx
 	$(PY) tools/make_pairs.py --dataset phone --split test --count 2 --output runs/phone_pairs
 	$(PY) tools/infer_onnx.py --model runs/zole/zole.onnx --left-dir runs/phone_pairs/left \

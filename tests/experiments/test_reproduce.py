@@ -88,6 +88,24 @@ def test_claims_are_judged_from_the_numbers():
     assert "best.pt is the pretrained model" in lines[0] and "18.000" in lines[0]
     assert "**reproduced**" in lines[1] and "DispNetC-80 (last.pt)" in lines[1]
     assert "synthetic-80 test split the lowest is at b" in lines[2]
+    # the demo's row is no claim of the paper: said as such, judged by both figures
+    demo = rep.ADAPTATIONS["zole-demo"]
+    best["target"][demo] = {"psnr": 20.8, "3px": 0.26}  # beats pretrained and ZOLE-S, not ZOLE (19.0)
+    best["target"]["ZOLE"]["3px"] = 0.20
+    line = next(line for line in rep._claims(best, rising) if demo in line)
+    assert line.startswith("- Not a claim of the paper") and "both 3-px error and PSNR DispNetC (pretrained), ZOLE-S of" in line
+    best["target"][demo]["psnr"] = 19.5
+    assert "PSNR none of" in next(line for line in rep._claims(best, rising) if demo in line)
+
+
+def test_the_demo_row_is_zole_with_the_demo_presets_changes():
+    base = rep.preset(rep.ReproduceConfig()).run
+    run = rep._mode_run(base, "zole-demo", "OUT")
+    assert run.zole.mode == "zole" and run.out == os.path.join("OUT", "runs", "zole-demo")
+    assert (run.zole.pseudo_level, run.zole.target_scale, run.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
+    plain = rep._mode_run(base, "zole", "OUT")
+    assert (plain.zole.pseudo_level, plain.zole.target_scale, plain.proxy_max_disparity) == ("zoomed", 1.0, 32)
+    assert dataclasses.replace(run, zole=plain.zole, out=plain.out, proxy_max_disparity=32) == plain
 
 
 def test_cli_help_and_user_error(tmp_path):
@@ -107,6 +125,7 @@ def test_presets_have_the_papers_sizes_and_flags_override_them():
     cpu = rep.preset(rep.ReproduceConfig(iterations=30, num_test=5, resolutions=("64",)))
     assert (cpu.run.zole.iterations, cpu.run.zole.val_every, cpu.num_test, cpu.resolutions) == (30, 30, 5, ("64",))
     assert cpu.run.image_size == (320, 320) and cpu.test_resolution == (427, 427)
+    assert rep.preset(rep.ReproduceConfig()).num_test == 48  # the whole phone test split
 
 
 def test_tables_replace_their_section_of_the_results_document(tiny, tmp_path):

@@ -16,13 +16,14 @@ import pytest
 import torch
 
 from zole.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from zole.cli import UserError
+from zole.cli import UserError, with_leaves
 from zole.data import MixedStereo
 from zole.evaluation import model_predictor
 from zole.inference import predict_tensor
 from zole.models import make_trainable
 from zole.training import zole_train
 from zole.training.engine import TrainingDiverged
+from zole.training.presets import DEMO_CHANGES
 from zole.training.stream import BatchStream
 from zole.training.zole_train import (ZoleRun, ZoomTeacher, cpu_preset, pseudo_ground_truth,
                                       resolve_run, train_zole)
@@ -59,12 +60,16 @@ def test_defaults_are_the_papers():
 
 
 def test_the_preset_is_cpu_unless_paper_is_asked_for():
-    # any flag at all used to switch to the paper's values; `make demo` gives no --preset
+    # any flag at all used to switch to the paper's values
     for argv in ([], ["--seed", "1"], ["--mode", "zole-s", "--lr", "1e-4"]):
         run = _run(argv)
         assert run.preset == "cpu" and run == dataclasses.replace(
             cpu_preset(ZoleRun()), seed=run.seed, zole=run.zole), argv
         assert (run.zole.iterations, run.image_size, run.num_target) == (360, (320, 320), 400)
+    demo = _run(["--preset", "demo"])  # make demo's: the cpu preset and two changes
+    assert demo == dataclasses.replace(with_leaves(cpu_preset(ZoleRun()), DEMO_CHANGES), preset="demo")
+    assert (demo.zole.pseudo_level, demo.zole.target_scale, demo.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
+    assert (demo.num_val, demo.num_test) == (24, 48)
     paper = _run(["--preset", "paper", "--seed", "1"])
     assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)
     shown = " ".join(_parser().format_help().split())

@@ -2,8 +2,9 @@
 
 ``reproduce(config)`` runs, into ``config.out``:
 
-1. four adaptations of the pretrained model with ``zole.training.zole_train`` on one code
-   path: DispNetC-80, ZOLE-S, ZOLE and the Tonioni et al. (ICCV 2017)-style baseline
+1. five adaptations of the pretrained model with ``zole.training.zole_train`` on one code
+   path: DispNetC-80, ZOLE-S, ZOLE, ZOLE with ``make demo``'s two changes (``VARIANTS``: not
+   in the paper) and the Tonioni et al. (ICCV 2017)-style baseline
    (``zole.training.proxy``), each in ``OUT/runs/MODE`` (a finished run is reused, an
    interrupted one resumed, so a rerun after Ctrl-C continues);
 2. Table 1: every model, plus OpenCV's StereoSGBM and AD-Census, on the target (phone) test
@@ -45,7 +46,7 @@ import torch
 
 from zole.baselines import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint, read_checkpoint
-from zole.cli import UserError, to_jsonable, write_resolved_config
+from zole.cli import UserError, to_jsonable, with_leaves, write_resolved_config
 from zole.config import ComputeOptions
 from zole.data import InMemoryCache, collate_stereo
 from zole.data.factory import evaluation_data, make_dataset
@@ -55,13 +56,18 @@ from zole.report import (check_section, markdown_table, plot_validation_curves, 
                          save_comparison_strip, write_json)
 from zole.experiments.scale_diversity import (format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
+from zole.training.presets import DEMO_CHANGES
 from zole.training.zole_train import ZoleRun, cpu_preset, train_zole
 
 # Table 1's adapted models, in the paper's order, and their display names.
 ADAPTATIONS = {"dispnetc-80": "DispNetC-80", "zole-s": "ZOLE-S", "zole": "ZOLE",
+               "zole-demo": "ZOLE with make demo's changes",
                "tonioni": "Tonioni et al.-style (AD-Census, LR check)"}
 PRETRAINED = "DispNetC (pretrained)"
-SHORT = {"dispnetc-80": "DispNetC-80", "zole-s": "ZOLE-S", "zole": "ZOLE", "tonioni": "Tonioni-style"}
+SHORT = {"dispnetc-80": "DispNetC-80", "zole-s": "ZOLE-S", "zole": "ZOLE", "zole-demo": "ZOLE (demo)",
+         "tonioni": "Tonioni-style"}
+# Rows that are not a mode of Algorithm 1 as published: {row: (the zole_train mode, its leaves)}.
+VARIANTS = {"zole-demo": ("zole", DEMO_CHANGES)}
 CLASSICAL = {"sgbm": "StereoSGBM (OpenCV)", "ad-census": "AD-Census"}
 TARGET_COLUMNS = ("psnr", "ssim", "epe", "3px")
 SYNTHETIC_COLUMNS = ("epe", "3px")
@@ -107,7 +113,7 @@ def preset(config: ReproduceConfig) -> _Preset:
         run = cpu_preset(ZoleRun())
         # the paper's test resolution relative to the training pairs (1024 / 768): 320 -> 427
         fed = tuple(round(run.zole.test_scale * size) for size in run.image_size)
-        chosen = _Preset(run, num_test=run.num_val, test_resolution=fed,
+        chosen = _Preset(run, num_test=run.num_test or run.num_val, test_resolution=fed,
                          resolutions=("192", "256", "320", "384", "448", "512", "640"),
                          max_disparity=run.proxy_max_disparity)
     elif config.preset == "paper":
@@ -136,7 +142,10 @@ def preset(config: ReproduceConfig) -> _Preset:
 
 
 def _mode_run(base: ZoleRun, mode: str, out: str) -> ZoleRun:
-    return dataclasses.replace(base, zole=dataclasses.replace(base.zole, mode=mode),
+    """The run of row ``mode`` (an Algorithm 1 mode, or a ``VARIANTS`` row) in OUT/runs/MODE."""
+    trained, leaves = VARIANTS.get(mode, (mode, {}))
+    run = with_leaves(base, leaves) if leaves else base
+    return dataclasses.replace(run, zole=dataclasses.replace(run.zole, mode=trained),
                                out=os.path.join(out, "runs", mode))
 
 
@@ -264,6 +273,16 @@ def _claims(best: Dict[str, Dict[str, dict]], table3: Dict[str, dict],
                      f"pretrained model; its final weights score PSNR {cell(last['target'], final, 'psnr')}"
                      f" and 3-px error {cell(last['target'], final, '3px')}.")
         lines.append(line)
+    demo = ADAPTATIONS["zole-demo"]
+    if demo in target and PRETRAINED in target:
+        others = [name for name in (PRETRAINED, "ZOLE-S", "ZOLE") if name in target]
+        beaten = [name for name in others if target[demo]["3px"] < target[name]["3px"]
+                  and target[demo]["psnr"] > target[name]["psnr"]]
+        lines.append(
+            f"- Not a claim of the paper: *{demo}* beats by both 3-px error and PSNR "
+            f"{', '.join(beaten) if beaten else 'none'} of {', '.join(others)}. 3-px error "
+            + ", ".join(f"{cell(target, name, '3px')} ({name})" for name in [demo] + others)
+            + "; PSNR " + ", ".join(f"{cell(target, name, 'psnr')}" for name in [demo] + others) + ".")
     networks = {name: row for rows in (synthetic, last["synthetic"]) for name, row in rows.items()
                 if name not in CLASSICAL.values()}
     if any(name.startswith("DispNetC-80") for name in networks):
@@ -426,6 +445,15 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
         f"{n_target} phone pairs; EPE and 3-px error use the hidden ground truth, which the paper "
         f"did not have.\n",
         markdown_table(best["target"], TARGET_COLUMNS), "",
+    ]
+    if "zole-demo" in histories:
+        parts += [f"{ADAPTATIONS['zole-demo']}: ZOLE with "
+                  + ", ".join(f"`--{key.replace('_', '-')} {value:.4g}`" if isinstance(value, float)
+                              else f"`--{key.replace('_', '-')} {value}`"
+                              for key, value in DEMO_CHANGES.items())
+                  + " (`tools/train_zole.py --preset demo`, what `make demo` runs; not in the "
+                  "paper).\n"]
+    parts += [
         f"Synthetic-80 test: {n_synthetic} pairs.\n",
         markdown_table(best["synthetic"], SYNTHETIC_COLUMNS), "",
     ]
@@ -454,5 +482,5 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
     return "\n".join(parts) + "\n"
 
 
-__all__ = ["ADAPTATIONS", "CLASSICAL", "Interrupted", "ReproduceConfig", "document_section", "preset",
+__all__ = ["ADAPTATIONS", "CLASSICAL", "VARIANTS", "Interrupted", "ReproduceConfig", "document_section", "preset",
            "reproduce", "results_document", "section_name", "train_mode"]

@@ -55,16 +55,18 @@ def row_labels(mode: str) -> Dict[str, str]:
 
 def test_sets(run: ZoleRun):
     """(name, dataset, ground truth, metrics) of the target and synthetic test splits, cached:
-    every model reads the same pairs, rendered once."""
+    every model reads the same pairs, rendered once. ``--num-test`` pairs of each (default
+    ``--num-val``'s count; None: the whole split)."""
     sets = []
-    target = InMemoryCache(make_dataset(run.val, "test", run.val_root, run.num_val, run.image_size,
+    count = run.num_val if run.num_test is None else run.num_test
+    target = InMemoryCache(make_dataset(run.val, "test", run.val_root, count, run.image_size,
                                         run.seed, hide_ground_truth=True))
-    gt = make_ground_truth(run.val, make_dataset(run.val, "test", run.val_root, run.num_val,
-                                                 run.image_size, run.seed), "test", run.num_val,
+    gt = make_ground_truth(run.val, make_dataset(run.val, "test", run.val_root, count,
+                                                 run.image_size, run.seed), "test", count,
                            run.image_size, run.seed)
     gt = None if gt is None else [gt[i] for i in range(len(target))]
     sets.append((f"target test ({run.val})", target, gt, TARGET_COLUMNS))
-    synthetic = InMemoryCache(make_dataset(run.synthetic, "test", run.synthetic_root, run.num_val,
+    synthetic = InMemoryCache(make_dataset(run.synthetic, "test", run.synthetic_root, count,
                                            run.image_size, run.seed))
     sets.append((f"synthetic test ({run.synthetic})", synthetic, None, SOURCE_COLUMNS))
     return sets

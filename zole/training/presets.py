@@ -32,7 +32,9 @@ ZOLE_PRESETS = {
     # Algorithm 1 sized for a 2-core machine and the shipped width-0.25 model. Where it differs
     # from the paper (in brackets): 320 x 320 embedded pairs (768 x 768), 256 x 256 crops
     # (640 x 640), batch 4 (6), 360 iterations (10^4) validated every 60 (500) on 24 pairs
-    # (320), 24 test pairs per split (320 phone, 1619 synthetic), 400 target and 1684
+    # (320), 48 test pairs per split (the whole phone test split; 320 phone, 1619 synthetic:
+    # the 24-pair blocks of the phone test stream range 6.6-15.0% in the shipped model's 3-px
+    # error, docs/RESULTS.md), 400 target and 1684
     # synthetic training pairs (1900 and 8000: the same proportion, so --batch-mix list also
     # gives 0.19), validation and test pairs fed at 427 x 427 = 4/3 x 320, which the deploy
     # net adapts to 448 x 448 (1024 x 1024, already a multiple of 64). As published: the batch
@@ -41,8 +43,16 @@ ZOLE_PRESETS = {
     # 360 x 4 slots draws about 1160 pairs, each rendered once (~0.16 s) and cached (~1 MB).
     "cpu": {"preset": "cpu", "iterations": 360, "batch_size": 4, "crop": (256, 256),
             "val_every": 60, "image_size": (320, 320), "num_target": 400,
-            "num_synthetic": CPU_NUM_SYNTHETIC, "num_val": 24, "threads": 1,
+            "num_synthetic": CPU_NUM_SYNTHETIC, "num_val": 24, "num_test": 48, "threads": 1,
             "proxy_max_disparity": 32},
 }
 
-__all__ = ["DEFAULT_PRESET", "CPU_NUM_SYNTHETIC", "PRETRAIN_PRESETS", "ZOLE_PRESETS"]
+# make demo's two changes to Algorithm 1, neither in the paper (README, "make demo"): each
+# target crop's D mapped to StereoSGBM's level and spread, searching 48 px (the 4/3 pairs'
+# disparities), and the target training pairs resized to the scale at which validation and
+# testing feed the network (320 -> 427).
+DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48}
+# The cpu preset with them: what make demo runs (tools/train_zole.py --preset demo).
+ZOLE_PRESETS["demo"] = {**ZOLE_PRESETS["cpu"], **DEMO_CHANGES, "preset": "demo"}
+
+__all__ = ["DEFAULT_PRESET", "CPU_NUM_SYNTHETIC", "DEMO_CHANGES", "PRETRAIN_PRESETS", "ZOLE_PRESETS"]

@@ -85,11 +85,12 @@ class ZoleRun(RunOptions):
     num_target: Optional[int] = field(default=None, metadata={"help": "target training pairs (embedded: how many)"})
     num_synthetic: Optional[int] = field(default=None, metadata={"help": "synthetic training pairs"})
     num_val: Optional[int] = field(default=None, metadata={"help": "validation pairs"})
+    num_test: Optional[int] = field(default=None, metadata={"help": "test pairs of each split in the report after training (default: --num-val's)"})
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm: StereoSGBM's"})
     batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
-    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
+    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; demo: cpu with make demo's two changes (--pseudo-level sgbm, --target-scale 4/3, --proxy-max-disparity 48); paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
 
 
 def cpu_preset(run: ZoleRun) -> ZoleRun:
@@ -131,7 +132,7 @@ def _check(run: ZoleRun) -> None:
         if value < least:
             raise UserError(f"{flag} must be >= {least}, got {value}")
     for flag, value in (("--num-target", run.num_target), ("--num-synthetic", run.num_synthetic),
-                        ("--num-val", run.num_val)):
+                        ("--num-val", run.num_val), ("--num-test", run.num_test)):
         if value is not None and value < 1:
             raise UserError(f"{flag} must be >= 1, got {value}")
     if not (math.isfinite(cfg.zoom) and cfg.zoom > 0):
