@@ -85,7 +85,7 @@ class ZoleRun(RunOptions):
     num_target: Optional[int] = field(default=None, metadata={"help": "target training pairs (embedded: how many)"})
     num_synthetic: Optional[int] = field(default=None, metadata={"help": "synthetic training pairs"})
     num_val: Optional[int] = field(default=None, metadata={"help": "validation pairs"})
-    num_test: Optional[int] = field(default=None, metadata={"help": "test pairs of each split in the report after training (default: --num-val's)"})
+    num_test: Optional[int] = field(default=None, metadata={"help": "test pairs of each split in the report after training (None: as many as --num-val)"})
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm: StereoSGBM's"})
     batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
