@@ -482,5 +482,5 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
     return "\n".join(parts) + "\n"
 
 
-__all__ = ["ADAPTATIONS", "CLASSICAL", "VARIANTS", "Interrupted", "ReproduceConfig", "document_section", "preset",
-           "reproduce", "results_document", "section_name", "train_mode"]
+__all__ = ["ADAPTATIONS", "CLASSICAL", "VARIANTS", "Interrupted", "ReproduceConfig", "document_section",
+           "preset", "reproduce", "results_document", "section_name", "train_mode"]

@@ -47,7 +47,7 @@ SOURCE_COLUMNS = ("epe", "3px")
 
 
 def row_labels(mode: str) -> Dict[str, str]:
-    """The table's row names: start, best, last (and sgbm)."""
+    """The table's row names: start, best, last, sgbm and truth (the true disparity)."""
     name = MODE_NAMES.get(mode, mode)
     return {"start": START, "best": f"{name} best.pt", "last": f"{name} last.pt", "sgbm": SGBM,
             "truth": TRUTH}
