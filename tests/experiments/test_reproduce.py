@@ -93,9 +93,11 @@ def test_claims_are_judged_from_the_numbers():
     best["target"][demo] = {"psnr": 20.8, "3px": 0.26}  # beats pretrained and ZOLE-S, not ZOLE (19.0)
     best["target"]["ZOLE"]["3px"] = 0.20
     line = next(line for line in rep._claims(best, rising) if demo in line)
-    assert line.startswith("- Not a claim of the paper") and "both 3-px error and PSNR DispNetC (pretrained), ZOLE-S of" in line
+    assert line.startswith("- Not a claim of the paper")
+    assert "higher PSNR against DispNetC (pretrained), ZOLE-S; not against ZOLE." in line
     best["target"][demo]["psnr"] = 19.5
-    assert "PSNR none of" in next(line for line in rep._claims(best, rising) if demo in line)
+    line = next(line for line in rep._claims(best, rising) if demo in line)
+    assert "PSNR against none of them; not against DispNetC (pretrained), ZOLE-S, ZOLE." in line
 
 
 def test_the_demo_row_is_zole_with_the_demo_presets_changes():

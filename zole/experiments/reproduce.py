@@ -278,9 +278,11 @@ def _claims(best: Dict[str, Dict[str, dict]], table3: Dict[str, dict],
         others = [name for name in (PRETRAINED, "ZOLE-S", "ZOLE") if name in target]
         beaten = [name for name in others if target[demo]["3px"] < target[name]["3px"]
                   and target[demo]["psnr"] > target[name]["psnr"]]
+        rest = [name for name in others if name not in beaten]
         lines.append(
-            f"- Not a claim of the paper: *{demo}* beats by both 3-px error and PSNR "
-            f"{', '.join(beaten) if beaten else 'none'} of {', '.join(others)}. 3-px error "
+            f"- Not a claim of the paper: *{demo}* has both the lower 3-px error and the higher "
+            f"PSNR against {', '.join(beaten) if beaten else 'none of them'}"
+            + (f"; not against {', '.join(rest)}" if rest else "") + ". 3-px error "
             + ", ".join(f"{cell(target, name, '3px')} ({name})" for name in [demo] + others)
             + "; PSNR " + ", ".join(f"{cell(target, name, 'psnr')}" for name in [demo] + others) + ".")
     networks = {name: row for rows in (synthetic, last["synthetic"]) for name, row in rows.items()
