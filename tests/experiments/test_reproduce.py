@@ -33,8 +33,11 @@ def tiny(monkeypatch, tiny_checkpoint, tmp_path):
 def test_reproduce_writes_every_table_and_figure(tiny):
     results = rep.reproduce(tiny, ["test"])
     names = [rep.PRETRAINED, *rep.ADAPTATIONS.values(), *rep.CLASSICAL.values()]
+    assert list(results["table1"]["target"]) == names + [rep.TRUTH]  # the true disparity's PSNR
+    truth = results["table1"]["target"][rep.TRUTH]
+    assert math.isfinite(truth["psnr"]) and math.isfinite(truth["ssim"]) and "3px" not in truth
+    assert list(results["table1"]["synthetic"]) == names
     for split, columns in (("target", rep.TARGET_COLUMNS), ("synthetic", rep.SYNTHETIC_COLUMNS)):
-        assert list(results["table1"][split]) == names
         for name in names:
             for column in columns:
                 assert math.isfinite(results["table1"][split][name][column]), (split, name, column)

@@ -56,6 +56,7 @@ from zole.report import (check_section, markdown_table, plot_validation_curves, 
                          save_comparison_strip, write_json)
 from zole.experiments.scale_diversity import (format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
+from zole.experiments.zole_report import TRUTH, ground_truth_photometric
 from zole.training.presets import DEMO_CHANGES
 from zole.training.zole_train import ZoleRun, cpu_preset, train_zole
 
@@ -367,6 +368,8 @@ def reproduce(config: ReproduceConfig, argv: Optional[Sequence[str]] = None) -> 
         return rows
 
     best = table({**predictors, **classical})
+    if target_gt is not None:  # the PSNR that the true disparity itself gets (no EPE: it is 0)
+        best["target"][TRUTH] = ground_truth_photometric(target, target_gt)
     last = table({f"{ADAPTATIONS[mode]} (last.pt)": predict for mode, predict in final_predictors.items()})
     timings["Table 1"] = time.perf_counter() - start
 
@@ -445,7 +448,10 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
         "## Table 1: target and synthetic test splits\n",
         f"Adapted models with `best.pt` (best validation PSNR, as in the paper). Target test: "
         f"{n_target} phone pairs; EPE and 3-px error use the hidden ground truth, which the paper "
-        f"did not have.\n",
+        f"did not have."
+        + (" The last row is the left view synthesised with the true disparity: the PSNR a model "
+           "that matched exactly would get (the two cameras differ)." if TRUTH in best["target"] else "")
+        + "\n",
         markdown_table(best["target"], TARGET_COLUMNS), "",
     ]
     if "zole-demo" in histories:
