@@ -69,7 +69,8 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
     demo = _run(["--preset", "demo"])  # make demo's: the cpu preset and two changes
     assert demo == dataclasses.replace(with_leaves(cpu_preset(ZoleRun()), DEMO_CHANGES), preset="demo")
     assert (demo.zole.pseudo_level, demo.zole.target_scale, demo.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
-    assert (demo.num_val, demo.num_test) == (24, 48)
+    assert (demo.num_val, demo.num_test, zole_train.num_test_pairs(demo)) == (24, 48, 48)
+    assert zole_train.num_test_pairs(dataclasses.replace(demo, num_test=None)) == 24  # --num-val's
     paper = _run(["--preset", "paper", "--seed", "1"])
     assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)
     shown = " ".join(_parser().format_help().split())

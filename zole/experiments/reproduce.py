@@ -58,7 +58,7 @@ from zole.experiments.scale_diversity import (format_resolution, jsonable_metric
                                   save_zoom_strip, scale_diversity, scales_of)
 from zole.experiments.zole_report import TRUTH, ground_truth_photometric
 from zole.training.presets import DEMO_CHANGES
-from zole.training.zole_train import ZoleRun, cpu_preset, train_zole
+from zole.training.zole_train import ZoleRun, cpu_preset, num_test_pairs, train_zole
 
 # Table 1's adapted models, in the paper's order, and their display names.
 ADAPTATIONS = {"dispnetc-80": "DispNetC-80", "zole-s": "ZOLE-S", "zole": "ZOLE",
@@ -114,7 +114,7 @@ def preset(config: ReproduceConfig) -> _Preset:
         run = cpu_preset(ZoleRun())
         # the paper's test resolution relative to the training pairs (1024 / 768): 320 -> 427
         fed = tuple(round(run.zole.test_scale * size) for size in run.image_size)
-        chosen = _Preset(run, num_test=run.num_test or run.num_val, test_resolution=fed,
+        chosen = _Preset(run, num_test=num_test_pairs(run), test_resolution=fed,
                          resolutions=("192", "256", "320", "384", "448", "512", "640"),
                          max_disparity=run.proxy_max_disparity)
     elif config.preset == "paper":

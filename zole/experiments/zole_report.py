@@ -34,7 +34,7 @@ from zole.evaluation import evaluate, model_predictor
 from zole.metrics import photometric_metrics
 from zole.report import markdown_table, plot_validation_curve, save_comparison_strip, write_json
 
-from zole.training.zole_train import ZoleRun, train_zole
+from zole.training.zole_train import ZoleRun, num_test_pairs, train_zole
 
 MODE_NAMES = {"zole": "ZOLE", "zole-s": "ZOLE-S", "dispnetc-80": "DispNetC-80", "tonioni": "Tonioni-style"}
 START = "shipped model (start)"
@@ -58,7 +58,7 @@ def test_sets(run: ZoleRun):
     every model reads the same pairs, rendered once. ``--num-test`` pairs of each (default
     ``--num-val``'s count; None: the whole split)."""
     sets = []
-    count = run.num_val if run.num_test is None else run.num_test
+    count = num_test_pairs(run)
     target = InMemoryCache(make_dataset(run.val, "test", run.val_root, count, run.image_size,
                                         run.seed, hide_ground_truth=True))
     gt = make_ground_truth(run.val, make_dataset(run.val, "test", run.val_root, count,

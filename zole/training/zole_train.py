@@ -90,7 +90,13 @@ class ZoleRun(RunOptions):
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm: StereoSGBM's"})
     batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
-    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; demo: cpu with make demo's two changes (--pseudo-level sgbm, --target-scale 4/3, --proxy-max-disparity 48); paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
+    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; demo: cpu with make demo's two changes to Algorithm 1 (the flags below show its values); paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
+
+
+def num_test_pairs(run: ZoleRun) -> Optional[int]:
+    """How many pairs of each test split the report evaluates: ``--num-test``, else as many as
+    ``--num-val`` (None: the whole split)."""
+    return run.num_val if run.num_test is None else run.num_test
 
 
 def cpu_preset(run: ZoleRun) -> ZoleRun:
@@ -513,8 +519,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                     metadata=metadata, description=cfg.mode, step_state=teacher)
 
 
-__all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "presets", "add_arguments",
-           "resolve_run", "train_zole", "make_step", "pseudo_ground_truth", "left_right_checked",
-           "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated", "l1_line",
-           "SGBM_MIN_COVERAGE",
-           "ZoomTeacher"]
+__all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "num_test_pairs", "presets",
+           "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
+           "left_right_checked", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
+           "l1_line", "SGBM_MIN_COVERAGE", "ZoomTeacher"]
