@@ -4,7 +4,7 @@
 The default is --preset cpu, the shipped checkpoint's recipe sized for a 2-core machine,
 whatever other flags are given; --preset paper is the published recipe (1.2M iterations).
 A run already in --out is continued with --resume (only the schedule, --iterations and
---lr-steps, and --val-every, --threads, --device may change: that is how a time-limited run is
+--lr-steps, and --val-every, --threads, --workers, --device may change: that is how a time-limited run is
 shortened) or started afresh with --overwrite. Ctrl-C or SIGTERM saves last.pt (exit 130, 143).
 
     python tools/pretrain.py --out runs/pretrain                  # the shipped model's recipe

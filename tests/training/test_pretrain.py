@@ -124,7 +124,7 @@ def test_resume_may_change_the_schedule_and_nothing_else(tmp_path):
     pretrain(run, argv=["test"], progress=False)
     with pytest.raises(UserError, match=re.escape("--lr 0.0004 (the run) vs 0.001 (now); --num-pairs 4 "
                                                   "(the run) vs 3 (now). A resume may change only "
-                                                  "--iterations, --lr-steps, --val-every, --threads, --device;")):
+                                                  "--iterations, --lr-steps, --val-every, --threads, --workers, --device;")):
         pretrain(resolve_run(_args(*_tiny(tmp_path, "--iterations", "3", "--resume", "--num-pairs",
                                           "3", "--lr", "1e-3"))), argv=["test"], progress=False)
     # how a time-limited run is shortened: a new end and new lr steps

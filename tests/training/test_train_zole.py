@@ -497,7 +497,7 @@ def test_resume_is_exact_and_refuses_other_settings(tiny_checkpoint, tiny_args, 
     assert message.startswith(f"--resume: {split_dir / 'last.pt'} was trained with other settings: ")
     for difference in ("--batch-size 4 (the run) vs 2 (now)", "--lr 5e-05 (the run) vs 0.0001 (now)",
                        "--proxy-max-disparity 32 (the run) vs 64 (now)", "(the run used --preset cpu)",
-                       "may change only --iterations, --val-every, --threads, --device;"):
+                       "may change only --iterations, --val-every, --threads, --workers, --device;"):
         assert difference in message, difference
     assert _digest(split_dir) == before  # refused runs change nothing, config.json included
     _, second = train_zole(again("--resume", "--val-every", "3"), argv=["test"], progress=False)

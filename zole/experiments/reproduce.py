@@ -194,7 +194,7 @@ def _comparable(recipe: dict) -> dict:
     """The settings that change a run's result (JSON-normalised)."""
     recipe = json.loads(json.dumps(recipe))
     return {key: value for key, value in recipe.items()
-            if key not in ("resume", "overwrite", "out", "threads", "device")}
+            if key not in ("resume", "overwrite", "out", "threads", "workers", "device")}
 
 
 def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:

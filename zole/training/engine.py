@@ -173,9 +173,10 @@ LOCK_FILE = "train.lock"
 # iteration, and validation draws no random numbers), so best.pt is the best of the
 # validations that ran. --threads, --device and --out say where it runs (threads and devices
 # change the order of floating-point sums, so the weights agree to rounding, ~1e-10, not bit
-# for bit); --preset only picks values, and those are compared one by one.
-RESUMABLE = ("iterations", "lr_steps", "val_every", "threads", "device", "out", "resume",
-             "overwrite", "preset")
+# for bit), --workers who makes the batches (the same batches); --preset only picks values,
+# and those are compared one by one.
+RESUMABLE = ("iterations", "lr_steps", "val_every", "threads", "workers", "device", "out",
+             "resume", "overwrite", "preset")
 _NOT_SETTINGS = ("out", "resume", "overwrite", "preset")
 # zole.checkpoint.atomic_write's temporary files: .NAME.PID.HEX.tmp
 _TEMPORARY = re.compile(r"\.(?P<name>.+)\.\d+\.[0-9a-f]+\.tmp")

@@ -26,18 +26,25 @@ from .engine import RESUMABLE, Distributed, RunFolder, Trainer, setup_distribute
 @dataclass
 class RunOptions(ComputeOptions):
     """The runtime options of a training run (the fields of every trainer's run dataclass):
-    --device and --threads (``ComputeOptions``), OUT, --resume, --overwrite and --seed."""
+    --device and --threads (``ComputeOptions``), OUT, --resume, --overwrite, --seed and
+    --workers."""
 
     out: str = field(default="runs/train", metadata={"help": "output folder"})
     resume: bool = field(default=False, metadata={"help": "continue the run in OUT from OUT/last.pt; "
                                                           "only the schedule (--iterations, and --lr-steps "
                                                           "where the trainer has one), --val-every, "
-                                                          "--threads and --device may differ from the "
+                                                          "--threads, --workers and --device may differ "
+                                                          "from the "
                                                           "run's settings"})
     overwrite: bool = field(default=False, metadata={"help": "start OUT afresh: delete the run it holds (last.pt, "
                                                              "best.pt, the logs and reports) once this one is "
                                                              "set up"})
     seed: int = field(default=0, metadata={"help": "seed of the initialisation, the data order and the crops"})
+    workers: int = field(default=1, metadata={"help": "processes that make the coming training batches "
+                                                      "(render the pairs, crop, augment) while the "
+                                                      "network trains on the current one (0: the "
+                                                      "training process makes them); the batches "
+                                                      "are the same either way"})
 
 
 @dataclass
@@ -58,6 +65,9 @@ class RunParts:
     metadata: Dict[str, object]  # "source" and "training"; launch adds the command and recipe
     description: str
     step_state: Optional[object] = None  # the step's own state for last.pt (see Trainer)
+    # called when the run ends, however it ends: stops the processes that make the batches
+    # (BatchStream.close), which would otherwise hang the interpreter's exit after a stop
+    close: Optional[Callable[[], None]] = None
 
 
 def git_commit() -> str:
@@ -108,9 +118,13 @@ def launch(run: RunOptions, batch_size: int, build: Callable[[Distributed], RunP
         folder.begin()
         if dist_info.is_main:
             write_resolved_config(run.out, run, argv)
-        if run.resume:
-            trainer.resume()
-        return parts.model, trainer.run(stop_after=stop_after)
+        try:
+            if run.resume:
+                trainer.resume()
+            return parts.model, trainer.run(stop_after=stop_after)
+        finally:
+            if parts.close is not None:
+                parts.close()
 
 
 __all__ = ["RunOptions", "RunParts", "launch", "ddp_wrapped", "git_commit"]

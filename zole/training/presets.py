@@ -40,11 +40,16 @@ ZOLE_PRESETS = {
     # net adapts to 448 x 448 (1024 x 1024, already a multiple of 64). As published: the batch
     # mix (0.19 target), lr, zoom, loss weights, graph. AD-Census searches 32 pixels (the
     # embedded phone pairs' disparities stay below 24 here). Of the synthetic pool a run of
-    # 360 x 4 slots draws about 1160 pairs, each rendered once (~0.16 s) and cached (~1 MB).
+    # 360 x 4 slots draws about 1160 pairs, each rendered once (~0.22 s) and cached (~1 MB).
+    # Rendering takes longer than training (0.9 s against 0.5 s per iteration, 1 thread each),
+    # so two worker processes make the batches ahead while the network trains at 1 thread:
+    # 0.75 s per iteration instead of 1.37 on two cores. Each worker caches what it rendered.
+    # (600 iterations, what the time of 360 without workers buys, were measured with make
+    # demo's run: validation still picks iteration 360, docs/RESULTS.md.)
     "cpu": {"preset": "cpu", "iterations": 360, "batch_size": 4, "crop": (256, 256),
             "val_every": 60, "image_size": (320, 320), "num_target": 400,
             "num_synthetic": CPU_NUM_SYNTHETIC, "num_val": 24, "num_test": 48, "threads": 1,
-            "proxy_max_disparity": 32},
+            "workers": 2, "proxy_max_disparity": 32},
 }
 
 # make demo's two changes to Algorithm 1, neither in the paper (README, "make demo"): each

@@ -80,7 +80,7 @@ def _check(run: PretrainRun) -> None:
     for flag, value, least in (("--iterations", recipe.iterations, 1),
                                ("--batch-size", recipe.batch_size, 1),
                                ("--val-every", run.val_every, 0), ("--val-pairs", run.val_pairs, 1),
-                               ("--threads", run.threads, 0)):
+                               ("--threads", run.threads, 0), ("--workers", run.workers, 0)):
         if value < least:
             raise UserError(f"{flag} must be >= {least}, got {value}")
     if run.num_pairs is not None and run.num_pairs < 1:
@@ -149,7 +149,8 @@ def _parts(run: PretrainRun, dist_info) -> RunParts:
         model.mean.copy_(torch.cat(means).to(model.mean))
     optimizer = build_optimizer(model, run.recipe.solver)
     stream = BatchStream(train_data, run.recipe.batch_size, run.seed,
-                         rank=dist_info.rank, world_size=dist_info.world_size)
+                         rank=dist_info.rank, world_size=dist_info.world_size,
+                         workers=run.workers, end=run.recipe.iterations)
     val_data = _validation(run)
 
     def make_step(ddp_model):
@@ -180,7 +181,7 @@ def _parts(run: PretrainRun, dist_info) -> RunParts:
                     lambda it: learning_rate(recipe.solver.lr, it, recipe.lr_steps, recipe.lr_gamma),
                     validate=lambda: _disparity_errors(evaluate(finite_predictions(model_predictor(model)), val_data)),
                     val_every=run.val_every, best_key="epe", higher_is_better=False,
-                    metadata=metadata, description="pretrain")
+                    metadata=metadata, description="pretrain", close=stream.close)
 
 
 __all__ = ["PretrainRun", "DEFAULT_PRESET", "cpu_preset", "presets", "add_arguments", "resolve_run",

@@ -133,7 +133,7 @@ def _check(run: ZoleRun) -> None:
     for flag, value, least in (("--iterations", cfg.iterations, 1), ("--batch-size", cfg.batch_size, 1),
                                ("--teacher-every", cfg.teacher_every, 0),
                                ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0),
-                               ("--seed", run.seed, 0),
+                               ("--workers", run.workers, 0), ("--seed", run.seed, 0),
                                ("--batch-seed", 0 if run.batch_seed is None else run.batch_seed, 0)):
         if value < least:
             raise UserError(f"{flag} must be >= {least}, got {value}")
@@ -503,7 +503,8 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
     model = make_trainable(load_checkpoint(run.checkpoint, map_location=dist_info.device))
     train, shuffle, val = _datasets(run)
     stream = BatchStream(train, cfg.batch_size, _draw_seed(run), shuffle=shuffle,
-                         rank=dist_info.rank, world_size=dist_info.world_size)
+                         rank=dist_info.rank, world_size=dist_info.world_size,
+                         workers=run.workers, end=cfg.iterations)
     optimizer = build_optimizer(model, cfg.solver)
     mode = "Tonioni et al. 2017-style baseline" if cfg.mode == "tonioni" else "Zoom and Learn, Algorithm 1"
     metadata = {
@@ -516,7 +517,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                     cfg.iterations, lambda it: cfg.solver.lr,
                     validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
                     val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
-                    metadata=metadata, description=cfg.mode, step_state=teacher)
+                    metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close)
 
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "num_test_pairs", "presets",
