@@ -18,6 +18,7 @@ from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, 
 from zole.checkpoint import load_any
 from zole.config import PretrainConfig
 from zole.data import InMemoryCache, RandomCrop, SyntheticAugment
+from zole.data.cache import available_cores
 from zole.data.factory import KINDS, make_dataset
 from zole.evaluation import evaluate, model_predictor
 from zole.models import VIEWS, build_model, compute_channel_mean, make_trainable
@@ -132,15 +133,22 @@ def pretrain(run: PretrainRun, argv=None, stop_after: Optional[int] = None, prog
     log.jsonl, validation.jsonl, last.pt, best.pt}. The flags and OUT are checked first
     (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
-    _, result = launch(run, run.recipe.batch_size, lambda dist_info: _parts(run, dist_info),
+    _, result = launch(run, run.recipe.batch_size, lambda dist_info: _parts(run, dist_info, progress),
                        argv=argv, stop_after=stop_after, progress=progress)
     return result
 
 
-def _parts(run: PretrainRun, dist_info) -> RunParts:
+def _parts(run: PretrainRun, dist_info, progress: bool = True) -> RunParts:
     model, lineage = _initial_model(run)
     model = model.to(dist_info.device)
     cached, train_data = _training_data(run)
+    embedded = run.dataset.startswith("synthetic")
+    if embedded:
+        # Every pair rendered up front on all cores (4000 pairs of 320 x 320: about 7 minutes on
+        # 2), so that the batch workers share this one copy: rendered on demand, the first epoch
+        # waited for the renderer (1.1-1.3 s per iteration against 0.2-0.3 s for the step).
+        cached.fill(max(1, available_cores() // dist_info.world_size),
+                    progress=progress and dist_info.is_main)
     if not run.resume and run.init is None:
         # The per-channel mean of each view's training images (Caffe's img0s_aug and img1s_aug
         # blob 2), one row of model.mean per view.
@@ -169,7 +177,6 @@ def _parts(run: PretrainRun, dist_info) -> RunParts:
             return out
         return step
 
-    embedded = run.dataset.startswith("synthetic")
     metadata = {
         "source": f"{run.dataset} ({'embedded, ' + 'x'.join(map(str, run.image_size)) if embedded else run.root})",
         "training": "supervised DispNetC pretraining (Mayer et al. recipe), tools/pretrain.py",
