@@ -18,15 +18,6 @@ class _Counting:
         return self.dataset[index]
 
 
-def _equal(a, b):
-    assert a.keys() == b.keys()
-    for key, value in a.items():
-        if isinstance(value, np.ndarray):
-            assert np.array_equal(value, b[key], equal_nan=value.dtype.kind == "f"), key
-        else:
-            assert value == b[key], key
-
-
 def test_fill_on_processes_keeps_the_samples_made_on_demand():
     make = lambda: SyntheticStereo(num_pairs=5, height=64, width=96, seed=3)  # noqa: E731
     on_demand = InMemoryCache(make())
@@ -37,5 +28,5 @@ def test_fill_on_processes_keeps_the_samples_made_on_demand():
     assert counted.calls == 1  # the other four were made in the fill's processes
     assert all(index in filled for index in range(5))
     for index in range(5):
-        _equal(filled[index], on_demand[index])
+        np.testing.assert_equal(filled[index], on_demand[index])  # NaN == NaN here
     assert counted.calls == 1  # and kept: none made again

@@ -642,3 +642,39 @@ def test_target_scale_trains_on_the_target_pairs_resized(tiny_checkpoint, tiny_a
     train_zole(run, argv=["test"], progress=False)
     assert seen and all(size == (64, 64) for size in seen)
     assert json.loads((tmp_path / "out" / "config.json").read_text())["zole"]["target_scale"] == 1.5
+
+
+def _same_batch(a, b):
+    assert a.keys() == b.keys()
+    for key, value in a.items():
+        if torch.is_tensor(value):
+            torch.testing.assert_close(value, b[key], rtol=0, atol=0, equal_nan=True, msg=key)
+        else:
+            assert value == b[key], key
+
+
+def test_workers_make_the_batches_the_training_process_would(tiny_checkpoint, tiny_args, tmp_path):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path))
+    train, shuffle, _ = zole_train._datasets(run)
+    here = BatchStream(train, 4, 0, shuffle=shuffle)
+    train, shuffle, _ = zole_train._datasets(run)
+    ahead = BatchStream(train, 4, 0, shuffle=shuffle, workers=2, end=8)
+    # in order (the loop; 6 + 6 pairs, so the batches run over epochs), then asked out of
+    # order (a resume) and to the end, where the workers stop
+    for iteration in [0, 1, 2, 3, 4, 5, 3, 6, 7]:
+        _same_batch(ahead.batch(iteration), here.make_batch(iteration))
+    assert ahead._ahead is None
+    _same_batch(ahead.batch(2), here.make_batch(2))  # asked again after the end: started anew
+    ahead.close()
+    assert ahead._ahead is None
+
+
+def test_a_run_with_workers_is_the_run_without(tiny_checkpoint, tiny_args, tmp_path):
+    weights = {}
+    for workers in (0, 2):
+        out = tmp_path / f"workers{workers}"
+        train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--workers", str(workers))),
+                   argv=["test"], progress=False)
+        weights[workers] = read_checkpoint(out / "last.pt")["state_dict"]
+    for name, value in weights[0].items():
+        assert torch.equal(value, weights[2][name]), name

@@ -144,8 +144,8 @@ def _parts(run: PretrainRun, dist_info, progress: bool = True) -> RunParts:
     cached, train_data = _training_data(run)
     embedded = run.dataset.startswith("synthetic")
     if embedded:
-        # Every pair rendered up front on all cores (4000 pairs of 320 x 320: about 7 minutes on
-        # 2), so that the batch workers share this one copy: rendered on demand, the first epoch
+        # Every pair rendered up front on all cores (6000 pairs of 320 x 320: 8 minutes on 2),
+        # so that the batch workers share this one copy: rendered on demand, the first epoch
         # waited for the renderer (1.1-1.3 s per iteration against 0.2-0.3 s for the step).
         cached.fill(max(1, available_cores() // dist_info.world_size),
                     progress=progress and dist_info.is_main)

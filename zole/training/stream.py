@@ -117,11 +117,6 @@ class BatchStream:
         iterator shuts them down when it is dropped."""
         self._ahead = None
 
-    def __getstate__(self):
-        state = dict(self.__dict__)
-        state["_ahead"] = None  # a worker's copy makes batches itself
-        return state
-
     def make_batch(self, iteration: int) -> Dict[str, object]:
         """This rank's batch of ``iteration``, made here."""
         samples = []
