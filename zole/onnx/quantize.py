@@ -72,8 +72,9 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
                        "entropy": CalibrationMethod.Entropy}
 # Chosen by measurement (docs/int8.md, ``benchmarks/bench_onnx.py --int8-study``): of MinMax,
 # Entropy and the 99.5th .. 99.999th percentiles, the one whose EPE is closest to float32 on 192
-# PhoneStereo("val") pairs. For the shipped 35.7k model that is the 99.99th (+0.004 px; the
-# 99.9th, the choice for the earlier models, +0.224; MinMax +0.071; the 99.5th +0.869).
+# PhoneStereo("val") pairs. For the 35.7k model (shipped 17-18 Dec 2026) that is the 99.99th
+# (+0.004 px; the 99.9th, the choice for the earlier models, +0.224; MinMax +0.071; the 99.5th
+# +0.869); the 53.7k model shipped since is not re-measured yet.
 DEFAULT_CALIBRATION = "percentile:99.99"
 # Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
 # (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one
