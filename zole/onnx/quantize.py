@@ -9,7 +9,7 @@ quantise per output channel, ``zole.onnx.optimize``) in two steps:
    (``calibration_reader``: the user's own pairs from ``calibration_dir``, at the size the
    model will run at, or ``PhoneStereo("train")``) by ``DEFAULT_CALIBRATION``, chosen by
    measurement (``docs/int8.md``): MinMax ranges are set by a few outlying activations; the
-   99.99th percentile of each activation's histogram keeps the step small where the values
+   99.999th percentile of each activation's histogram keeps the step small where the values
    are (the 99.5th already clips too much).
 2. ``quantize_with_ranges``: onnxruntime's QDQ quantiser (QuantizeLinear / DequantizeLinear
    pairs, standard ONNX; onnxruntime fuses them into QLinearConv, QLinearMatMul,
@@ -72,10 +72,10 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
                        "entropy": CalibrationMethod.Entropy}
 # Chosen by measurement (docs/int8.md, ``benchmarks/bench_onnx.py --int8-study``): of MinMax,
 # Entropy and the 99.5th .. 99.999th percentiles, the one whose EPE is closest to float32 on 192
-# PhoneStereo("val") pairs. For the 35.7k model (shipped 17-18 Dec 2026) that is the 99.99th
-# (+0.004 px; the 99.9th, the choice for the earlier models, +0.224; MinMax +0.071; the 99.5th
-# +0.869); the 53.7k model shipped since is not re-measured yet.
-DEFAULT_CALIBRATION = "percentile:99.99"
+# PhoneStereo("val") pairs. For the 53.7k model (shipped 18 Dec 2026) that is the 99.999th,
+# onnxruntime's default percentile (-0.018 px; the 99.99th, the 35.7k model's choice, +0.024;
+# the 99.9th, the earlier models', -0.046; MinMax +0.058; the 99.5th +0.554).
+DEFAULT_CALIBRATION = "percentile"
 # Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
 # (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one
 # layer whose int8 error costs much (0.185 px of 48 val pairs; every other layer <= 0.02 px); on
