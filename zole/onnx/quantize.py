@@ -72,9 +72,10 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
                        "entropy": CalibrationMethod.Entropy}
 # Chosen by measurement (docs/int8.md, ``benchmarks/bench_onnx.py --int8-study``): of MinMax,
 # Entropy and the 99.5th .. 99.999th percentiles, the one whose EPE is closest to float32 on 192
-# PhoneStereo("val") pairs. For the 53.7k model (shipped 18 Dec 2026) that is the 99.999th,
-# onnxruntime's default percentile (-0.018 px; the 99.99th, the 35.7k model's choice, +0.024;
-# the 99.9th, the earlier models', -0.046; MinMax +0.058; the 99.5th +0.554).
+# PhoneStereo("val") pairs. For the 53.7k model (shipped 18 Dec 2026, 11:45-15:20 UTC) that is
+# the 99.999th, onnxruntime's default percentile (-0.018 px; the 99.99th, the 35.7k model's
+# choice, +0.024; the 99.9th, the earlier models', -0.046; MinMax +0.058; the 99.5th +0.554).
+# The 65.7k model shipped since has not had the study.
 DEFAULT_CALIBRATION = "percentile"
 # Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
 # (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one
