@@ -329,6 +329,74 @@ def test_sgbm_pseudo_level_maps_d_onto_the_matchers_disparity(monkeypatch):
     assert torch.equal(zole_train.sgbm_calibrated(blank, blank, squeezed, 16), squeezed)
 
 
+def test_sgbm_pseudo_level_gives_no_label_where_the_line_is_no_level_correction(monkeypatch):
+    """The guard: a slope outside SGBM_SLOPES, or a line most of SGBM's pixels disagree with,
+    leaves the pair without a label (all NaN); a line within both is applied."""
+    rng = np.random.default_rng(0)
+    d = torch.from_numpy(rng.uniform(2, 12, (1, 1, 40, 60)).astype(np.float32))
+    answers = {}
+    monkeypatch.setattr(zole_train, "baseline_predictor",
+                        lambda name, **kw: (lambda left, right: torch.from_numpy(answers["sgbm"])))
+    image = torch.zeros(1, 3, 40, 60)
+
+    def mapped(sgbm):
+        answers["sgbm"] = sgbm.astype(np.float32)
+        return zole_train.sgbm_calibrated(image, image, d, 16)
+
+    x = d.numpy()
+    assert torch.allclose(mapped(1.4 * x + 1.0), 1.4 * d + 1.0, atol=1e-3)  # a level correction
+    assert torch.isnan(mapped(5.0 * x - 3.0)).all()  # slope 5: SGBM one period off, not a level
+    assert torch.isnan(mapped(0.2 * x + 20.0)).all()  # slope 0.2: a degenerate fit
+    noisy = 1.4 * x + 1.0
+    wrong = rng.random(x.shape) < 0.6  # 60% of SGBM's pixels far off the line: no agreement
+    noisy[wrong] = rng.uniform(30, 48, int(wrong.sum()))
+    assert torch.isnan(mapped(noisy)).all()
+    noisy[wrong & (rng.random(x.shape) < 0.5)] = np.nan  # half of them invalid: of what is
+    assert torch.allclose(mapped(noisy), 1.4 * d + 1.0, atol=0.05)  # left, 57% agree: applied
+
+
+def _step_with_two_target_pairs(monkeypatch, size=64):
+    """make_step of a ZOLE run with --pseudo-level sgbm on a tiny DispNetC, over a stream
+    whose one batch holds two target pairs and one synthetic pair."""
+    from zole.models import build_model
+    from zole.training.engine import Distributed
+
+    torch.manual_seed(0)
+    model = make_trainable(build_model("DispNetC", 0.125))
+    batch = {"left": torch.rand(3, 3, size, size) * 255, "right": torch.rand(3, 3, size, size) * 255,
+             "disp": torch.full((3, 1, size, size), float("nan")),
+             "is_synthetic": torch.tensor([False, False, True])}
+    batch["disp"][2] = 3.0
+
+    class OneBatch:
+        def batch(self, iteration):
+            return {k: v.clone() for k, v in batch.items()}
+
+    run = dataclasses.replace(zole_train.presets()["demo"], workers=0)
+    return zole_train.make_step(run, model, model, OneBatch(), Distributed())
+
+
+def test_a_target_pair_without_a_label_is_left_out_of_both_target_terms(monkeypatch):
+    """make_step with --pseudo-level sgbm: the L1 ignores an unlabelled pair (all NaN D) and
+    the graph term is built on the labelled pairs only; no pair labelled: no graph term."""
+    seen = []
+    monkeypatch.setattr(zole_train, "graph_laplacian_loss",
+                        lambda current, left, curr, guide, **kw: seen.append(int(current.shape[0]))
+                        or current.sum() * 0.0)
+    monkeypatch.setattr(zole_train, "pseudo_ground_truth",
+                        lambda model, left, right, zoom, level, md: torch.stack(
+                            [torch.full_like(left[0, :1], 5.0), torch.full_like(left[0, :1], float("nan"))]))
+    step = _step_with_two_target_pairs(monkeypatch)
+    out = step(0)
+    assert seen == [1] and torch.isfinite(out["loss"])
+    assert float(out["target_mean_d"]) == pytest.approx(5.0)
+    monkeypatch.setattr(zole_train, "pseudo_ground_truth",
+                        lambda model, left, right, zoom, level, md: torch.full_like(left[:, :1], float("nan")))
+    out = step(0)
+    assert seen == [1] and float(out["graph"]) == 0.0 and "target_mean_d" not in out
+    assert torch.isfinite(out["loss"]) and "diverged" not in out
+
+
 def test_pseudo_check_runs_and_masks_the_target_term(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
     checked = []
     real = zole_train.left_right_checked

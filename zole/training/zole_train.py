@@ -290,8 +290,20 @@ def photometric_level(left: torch.Tensor, right: torch.Tensor, disparity: torch.
 
 
 # --pseudo-level sgbm fits D to StereoSGBM only where SGBM gives at least this share of a
-# crop's pixels (LR-checked, speckle-filtered); elsewhere D is kept as eq. (1) gives it.
+# crop's pixels (LR-checked, speckle-filtered); where it gives less, SGBM says nothing and D
+# is kept as eq. (1) gives it.
 SGBM_MIN_COVERAGE = 0.05
+# Where SGBM says something, the line a D + b must be a correction of D's level and spread:
+# a slope within SGBM_SLOPES (2x either way) and at least SGBM_MIN_AGREEMENT of SGBM's pixels
+# within SGBM_AGREEMENT_PIXELS (the benchmark's 3 px) of it. A pair whose line is not one
+# gets no label at all: SGBM contradicts D there, and the truth of make demo's training
+# crops (looked at afterwards, never in training) says both are then often wrong (D 30% of
+# its pixels on average, against 7% elsewhere) and that such a line can move D's mean 5x
+# from the truth (one batch of these wrecked the run with batch seed 2; docs/RESULTS.md,
+# "The SGBM line's guard"). The bounds were set before they were measured.
+SGBM_SLOPES = (0.5, 2.0)
+SGBM_MIN_AGREEMENT = 0.5
+SGBM_AGREEMENT_PIXELS = 3.0
 
 
 def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20) -> Tuple[float, float]:
@@ -322,8 +334,10 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
     """``disparity`` (D, B x 1 x H x W, the left view's, positive) mapped per pair by the line
     a D + b that fits StereoSGBM's disparity of the same pair best in L1 (``l1_line``) on the
     pixels where SGBM has one (``baseline_predictor("sgbm")`` with ``max_disparity``, invalid
-    pixels NaN: its left-right check, uniqueness and speckle filter). A pair where SGBM covers
-    less than ``SGBM_MIN_COVERAGE`` of the pixels, or whose fit is not increasing, keeps D. The classical matcher has no
+    pixels NaN: its left-right check, uniqueness and speckle filter). A pair keeps D where
+    SGBM covers less than ``SGBM_MIN_COVERAGE`` of the pixels; it is all NaN (no label) where
+    the slope a lies outside ``SGBM_SLOPES`` or fewer than ``SGBM_MIN_AGREEMENT`` of SGBM's
+    pixels lie within ``SGBM_AGREEMENT_PIXELS`` of the line. The classical matcher has no
     learnt prior, so it gives each pair's disparity level and spread; D gives the dense
     structure. No ground truth."""
     sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
@@ -332,9 +346,11 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
         has = np.isfinite(matched) & (matched > 0)
         a, b = 1.0, 0.0
         if has.mean() >= SGBM_MIN_COVERAGE:
-            a, b = l1_line(d[0].detach().cpu().numpy()[has], matched[has])
-            if not a > 0:
-                a, b = 1.0, 0.0
+            x, y = d[0].detach().cpu().numpy()[has], matched[has]
+            a, b = l1_line(x, y)
+            agreement = float((np.abs(a * x + b - y) <= SGBM_AGREEMENT_PIXELS).mean())
+            if not (SGBM_SLOPES[0] <= a <= SGBM_SLOPES[1] and agreement >= SGBM_MIN_AGREEMENT):
+                a, b = float("nan"), 0.0
         mapped.append(d * a + b)
     return torch.stack(mapped)
 
@@ -430,9 +446,12 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
             fine = pseudo_ground_truth(d_weights, left[is_target], right[is_target],
                                        cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity)
-            if not all_finite([fine]):
+            # --pseudo-level sgbm leaves the pairs that SGBM contradicts without a label
+            labelled = ~torch.isnan(fine).flatten(1).all(dim=1)
+            if not all_finite([fine[labelled]]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
-            # the graph Laplacians are built from the whole D; the L1 sees only checked pixels
+            # the graph Laplacians are built from the whole D of each labelled pair; the L1
+            # sees only checked pixels
             guide = fine
             if cfg.pseudo_check > 0 and diverged is None:
                 fine = left_right_checked(d_weights, left[is_target], right[is_target],
@@ -456,17 +475,18 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         out = {"l1": l1.detach()}
         n_target = int(is_target.sum())
         if cfg.mode == "zole":
-            if n_target:
+            n_graph = int(labelled.sum()) if n_target else 0
+            if n_graph:
                 # S(P; Theta(k)) is this forward, detached: no second forward.
-                current = pred[is_target]
-                lap = graph_laplacian_loss(current, left[is_target], current.detach(),
-                                           guide, **graph)
+                current = pred[is_target][labelled]
+                lap = graph_laplacian_loss(current, left[is_target][labelled], current.detach(),
+                                           guide[labelled], **graph)
                 if cfg.graph_normalization == "pixel":
                     lap = lap / float(cfg.graph.patch_size ** 2)
             else:
                 lap = pred.sum() * 0.0
             out["graph"] = lap.detach()
-            loss = loss + cfg.graph_weight * lap * _share(dist_info, float(n_target))
+            loss = loss + cfg.graph_weight * lap * _share(dist_info, float(n_graph))
         if n_target and cfg.mode != "dispnetc-80":
             # The drift monitor (cf. tools/check_premise.py's drift test): the mean disparity of
             # S and of its target (D, or the proxy) on this batch's target pairs, in pixels.
@@ -523,4 +543,5 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
            "left_right_checked", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
-           "l1_line", "SGBM_MIN_COVERAGE", "ZoomTeacher"]
+           "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
+           "SGBM_AGREEMENT_PIXELS", "ZoomTeacher"]
