@@ -355,9 +355,9 @@ def test_sgbm_pseudo_level_gives_no_label_where_the_line_is_no_level_correction(
     assert torch.allclose(mapped(noisy), 1.4 * d + 1.0, atol=0.05)  # left, 57% agree: applied
 
 
-def _step_with_two_target_pairs(monkeypatch, size=64):
-    """make_step of a ZOLE run with --pseudo-level sgbm on a tiny DispNetC, over a stream
-    whose one batch holds two target pairs and one synthetic pair."""
+def _step_with_two_target_pairs(monkeypatch, preset="demo", size=64):
+    """make_step of a ZOLE run of ``preset`` (demo: --pseudo-level sgbm) on a tiny DispNetC,
+    over a stream whose one batch holds two target pairs and one synthetic pair."""
     from zole.models import build_model
     from zole.training.engine import Distributed
 
@@ -372,7 +372,7 @@ def _step_with_two_target_pairs(monkeypatch, size=64):
         def batch(self, iteration):
             return {k: v.clone() for k, v in batch.items()}
 
-    run = dataclasses.replace(zole_train.presets()["demo"], workers=0)
+    run = dataclasses.replace(zole_train.presets()[preset], workers=0)
     return zole_train.make_step(run, model, model, OneBatch(), Distributed())
 
 
@@ -395,6 +395,9 @@ def test_a_target_pair_without_a_label_is_left_out_of_both_target_terms(monkeypa
     out = step(0)
     assert seen == [1] and float(out["graph"]) == 0.0 and "target_mean_d" not in out
     assert torch.isfinite(out["loss"]) and "diverged" not in out
+    # any other level: a NaN D is no missing label but a divergence
+    out = _step_with_two_target_pairs(monkeypatch, preset="cpu")(0)
+    assert out["diverged"] == "the zoomed pseudo ground truth D (eq. 1)"
 
 
 def test_pseudo_check_runs_and_masks_the_target_term(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):

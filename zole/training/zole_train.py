@@ -446,8 +446,11 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
             fine = pseudo_ground_truth(d_weights, left[is_target], right[is_target],
                                        cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity)
-            # --pseudo-level sgbm leaves the pairs that SGBM contradicts without a label
-            labelled = ~torch.isnan(fine).flatten(1).all(dim=1)
+            # --pseudo-level sgbm leaves the pairs that SGBM contradicts without a label (all
+            # NaN); with every other level a NaN in D is a divergence
+            labelled = torch.ones(fine.shape[0], dtype=torch.bool, device=fine.device)
+            if cfg.pseudo_level == "sgbm":
+                labelled = ~torch.isnan(fine).flatten(1).all(dim=1)
             if not all_finite([fine[labelled]]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
             # the graph Laplacians are built from the whole D of each labelled pair; the L1
