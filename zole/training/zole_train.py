@@ -300,7 +300,7 @@ SGBM_MIN_COVERAGE = 0.05
 # crops (looked at afterwards, never in training) says both are then often wrong (D 30% of
 # its pixels on average, against 7% elsewhere) and that such a line can move D's mean 5x
 # from the truth (one batch of these wrecked the run with batch seed 2; docs/RESULTS.md,
-# "The SGBM line's guard"). The bounds were set before they were measured.
+# "Seeds, ZOLE-S and the SGBM line's guard"). The bounds were set before they were measured.
 SGBM_SLOPES = (0.5, 2.0)
 SGBM_MIN_AGREEMENT = 0.5
 SGBM_AGREEMENT_PIXELS = 3.0
@@ -379,7 +379,8 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     structure from the zoom. The reason to try it: on 32 phone training pairs the per-pair
     level error (median) of D at r = 1.5 falls from 0.051 to 0.012 and its 3-px error from
     4.0% to 2.7%, where the photometric level only halves the former (docs/RESULTS.md,
-    "D's level from StereoSGBM").
+    "D's level from StereoSGBM"). A pair whose line is no level correction comes back all NaN
+    (``sgbm_calibrated``): no label.
     """
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
