@@ -75,7 +75,8 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
 # PhoneStereo("val") pairs. For the 53.7k model (shipped 18 Dec 2026, 11:45-15:20 UTC) that is
 # the 99.999th, onnxruntime's default percentile (-0.018 px; the 99.99th, the 35.7k model's
 # choice, +0.024; the 99.9th, the earlier models', -0.046; MinMax +0.058; the 99.5th +0.554).
-# The 65.7k model shipped since has not had the study.
+# On the 65.7k model shipped since, the 99.99th is closer by 0.003 px (+0.013 against +0.016;
+# test +0.011 against +0.004), a margin below what 192 pairs resolve, so the default stays.
 DEFAULT_CALIBRATION = "percentile"
 # Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
 # (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one

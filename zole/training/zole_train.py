@@ -344,14 +344,16 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
     mapped = []
     for d, matched in zip(disparity, sgbm(left, right)[:, 0].numpy()):
         has = np.isfinite(matched) & (matched > 0)
-        a, b = 1.0, 0.0
-        if has.mean() >= SGBM_MIN_COVERAGE:
-            x, y = d[0].detach().cpu().numpy()[has], matched[has]
-            a, b = l1_line(x, y)
-            agreement = float((np.abs(a * x + b - y) <= SGBM_AGREEMENT_PIXELS).mean())
-            if not (SGBM_SLOPES[0] <= a <= SGBM_SLOPES[1] and agreement >= SGBM_MIN_AGREEMENT):
-                a, b = float("nan"), 0.0
-        mapped.append(d * a + b)
+        if has.mean() < SGBM_MIN_COVERAGE:
+            mapped.append(d)
+            continue
+        x, y = d[0].detach().cpu().numpy()[has], matched[has]
+        a, b = l1_line(x, y)
+        agreement = float((np.abs(a * x + b - y) <= SGBM_AGREEMENT_PIXELS).mean())
+        if SGBM_SLOPES[0] <= a <= SGBM_SLOPES[1] and agreement >= SGBM_MIN_AGREEMENT:
+            mapped.append(d * a + b)
+        else:  # SGBM contradicts D: no label
+            mapped.append(torch.full_like(d, float("nan")))
     return torch.stack(mapped)
 
 
