@@ -221,26 +221,51 @@ def int8_study(args, folder) -> List[str]:
     """The calibration comparison (EPE change of each method on the phone val and test
     splits) and the per-layer sensitivity sweep (phone val; ``DEFAULT_CALIBRATION`` ranges):
     what ``DEFAULT_CALIBRATION`` and ``DEFAULT_FLOAT_LAYERS`` were chosen from."""
-    from zole.onnx.quantize import (DEFAULT_CALIBRATION, DEFAULT_CALIBRATION_PAIRS,
-                                    DEFAULT_FLOAT_LAYERS, calibrate, int8_accuracy,
+    from zole.onnx.quantize import (CALIBRATION_CONFIDENCE, DEFAULT_CALIBRATION,
+                                    DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS, calibrate,
+                                    choose_calibration, int8_accuracy, pair_errors,
                                     quantize_with_ranges, sensitivity_sweep)
     model = load_checkpoint(args.checkpoint)
     folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
-    splits = (("val", args.study_val_pairs), ("test", None))
+    ranges, paths, test_changes = {}, {}, {}
+    for index, method in enumerate(STUDY_METHODS):
+        ranges[method] = calibrate(folded, method, DEFAULT_CALIBRATION_PAIRS)
+        paths[method] = quantize_with_ranges(folded, Path(folder) / f"study_{index}.onnx",
+                                             ranges[method])
+        result = int8_accuracy({"float32": folded, "int8": paths[method]}, "phone", "test")
+        test_changes[method] = result["int8"]["epe"] - result["float32"]["epe"]
+    errors = pair_errors({"float32": folded, **paths}, "phone", "val",
+                         num_pairs=args.study_val_pairs)
+    float_errors = errors.pop("float32")
+    chosen, margins = choose_calibration(float_errors, errors)
+    float_val = float_errors[:, 0].sum() / float_errors[:, 1].sum()
+    level = f"{100 * CALIBRATION_CONFIDENCE:.0f}%"
     lines = [f"Calibration on {DEFAULT_CALIBRATION_PAIRS} PhoneStereo('train') pairs; "
              f"float layers {list(DEFAULT_FLOAT_LAYERS)}; EPE change of int8 against float32 "
-             f"(the method is chosen on val, {args.study_val_pairs} pairs)", "",
-             "| calibration | phone val | phone test |", "|---|---:|---:|"]
-    ranges = {}
+             f"(phone val, {len(float_errors)} pairs, float32 EPE {float_val:.3f}; phone test); "
+             f"'vs {DEFAULT_CALIBRATION}': how much closer to float32 on val than the default "
+             f"(negative: closer), with its {level} paired-bootstrap interval over the val pairs",
+             "", f"| calibration | phone val | vs {DEFAULT_CALIBRATION} ({level} interval) "
+             "| phone test |", "|---|---:|---:|---:|"]
     for method in STUDY_METHODS:
-        ranges[method] = calibrate(folded, method, DEFAULT_CALIBRATION_PAIRS)
-        path = quantize_with_ranges(folded, Path(folder) / "study.onnx", ranges[method])
-        changes = []
-        for split, pairs in splits:
-            result = int8_accuracy({"float32": folded, "int8": path}, "phone", split, None,
-                                   pairs)
-            changes.append(f"{result['int8']['epe'] - result['float32']['epe']:+.3f}")
-        lines.append(f"| {method} | {' | '.join(changes)} |")
+        values = errors[method]
+        change = values[:, 0].sum() / values[:, 1].sum() - float_val
+        observed, low, high = margins[method]
+        lines.append(f"| {method} | {change:+.3f} | {observed:+.3f} ({low:+.3f} .. {high:+.3f})"
+                     f" | {test_changes[method]:+.3f} |")
+    closest = min(margins, key=lambda method: margins[method][0])
+    rule = ("The rule (zole.onnx.quantize.choose_calibration): the method closest to float32 "
+            "on val replaces the default only if its interval lies below zero. ")
+    if closest == DEFAULT_CALIBRATION:
+        rule += f"The default, {closest}, is the closest: it stays."
+    elif chosen == closest:
+        rule += f"{closest}'s does: DEFAULT_CALIBRATION should become {closest!r}."
+    else:
+        rule += (f"{closest}'s does not (the pairs do not resolve its margin): "
+                 f"DEFAULT_CALIBRATION stays {DEFAULT_CALIBRATION!r}.")
+    lines += ["", rule]
+    for path in paths.values():
+        path.unlink()
     float_epe = int8_accuracy({"float32": folded}, "phone", "val")["float32"]["epe"]
     sweep = sensitivity_sweep(folded, ranges.get(DEFAULT_CALIBRATION) or calibrate(
         folded, DEFAULT_CALIBRATION), folder)

@@ -16,9 +16,10 @@ from onnx import TensorProto, helper, numpy_helper
 
 from zole.data import PhoneStereo
 from zole.onnx.quantize import (DEFAULT_CALIBRATION, DEFAULT_FLOAT_LAYERS, QUANTIZED_OPS,
-                                calibrate, calibration_reader, int8_accuracy, integer_data_movement,
-                                quantizable_layers, quantize_int8, quantize_with_ranges,
-                                sensitivity_sweep)
+                                calibrate, calibration_margin, calibration_reader,
+                                choose_calibration, int8_accuracy, integer_data_movement,
+                                pair_errors, quantizable_layers, quantize_int8,
+                                quantize_with_ranges, sensitivity_sweep)
 from zole.onnx_runtime import META_ARCH, META_QUANTIZATION, StereoSession, session_options
 
 PHONE_SIZE = {"height": 64, "width": 96}  # small PhoneStereo pairs: fast calibration
@@ -212,6 +213,46 @@ def test_export_tool_path_and_evaluation(tmp_path, models):
     assert result["float32"]["pairs"] == result["int8"]["pairs"] == 2
     assert np.isfinite(result["float32"]["epe"]) and np.isfinite(result["int8"]["epe"])
     assert result["float32"]["epe"] != result["int8"]["epe"]
+    errors = pair_errors({"float32": float_model, "int8": int8_model}, "phone", "test",
+                         num_pairs=2, size=(64, 96))
+    for name, rows in errors.items():  # the pooled EPE of int8_accuracy, pair by pair
+        assert rows.shape == (2, 2) and (rows[:, 1] > 0).all()
+        assert rows[:, 0].sum() / rows[:, 1].sum() == pytest.approx(result[name]["epe"])
+
+
+def _errors(epe_per_pair, pixels=1000):
+    """P x 2 pair_errors rows of pairs with these EPEs and ``pixels`` valid pixels each."""
+    return np.stack([np.asarray(epe_per_pair) * pixels, np.full(len(epe_per_pair), pixels)], 1)
+
+
+def test_calibration_rule_moves_the_default_only_for_a_resolved_margin():
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(1.0, 3.0, 192)
+    float_errors = _errors(truth)
+    # every pair 0.3 px worse under the default, within 0.01 under the other method: resolved
+    errors = {"default": _errors(truth + 0.3 + rng.normal(0, 0.01, 192)),
+              "other": _errors(truth + rng.normal(0, 0.01, 192))}
+    chosen, margins = choose_calibration(float_errors, errors, "default")
+    observed, low, high = margins["other"]
+    assert chosen == "other" and low < observed < high < 0
+    assert observed == pytest.approx(-0.3, abs=0.01)
+    assert margins["default"] == (0.0, 0.0, 0.0)
+    # a 0.005 px margin (exactly, pooled) drowned in per-pair noise of 0.3 px: the other
+    # method is the closest, but not by a margin the pairs resolve, so the default stays
+    noise = rng.normal(0, 0.3, 192)
+    noise -= noise.mean()
+    noisy = {"default": _errors(truth + 0.02 + noise),
+             "other": _errors(truth + 0.015 + noise[::-1])}
+    chosen, margins = choose_calibration(float_errors, noisy, "default")
+    assert margins["other"][0] == pytest.approx(-0.005)
+    assert chosen == "default" and margins["other"][1] < 0 < margins["other"][2]
+    # the rule resamples the same pairs for the three models and checks they are the same
+    assert calibration_margin(float_errors, errors["other"], errors["default"], seed=1) != \
+        calibration_margin(float_errors, errors["other"], errors["default"], seed=2)
+    with pytest.raises(ValueError, match="same pairs"):
+        calibration_margin(float_errors, errors["other"][:10], errors["default"])
+    with pytest.raises(ValueError, match="not among"):
+        choose_calibration(float_errors, errors, "minmax")
 
 
 def test_calibration_from_a_folder_of_pairs(models, tmp_path):

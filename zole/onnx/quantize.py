@@ -60,7 +60,9 @@ __all__ = ["DEFAULT_CALIBRATION_PAIRS", "QUANTIZED_OPS", "CALIBRATION_METHODS",
            "DEFAULT_CALIBRATION", "DEFAULT_FLOAT_LAYERS", "CalibrationReader",
            "PhoneCalibrationReader", "calibration_reader",
            "float_nodes", "quantizable_layers", "integer_data_movement", "calibrate",
-           "quantize_with_ranges", "quantize_int8", "int8_accuracy", "sensitivity_sweep"]
+           "quantize_with_ranges", "quantize_int8", "int8_accuracy", "pair_errors",
+           "calibration_margin", "choose_calibration", "CALIBRATION_CONFIDENCE",
+           "sensitivity_sweep"]
 
 QUANTIZED_OPS = ("Conv", "LeakyRelu", "Concat", "Add", "Slice", "DepthToSpace", "Split",
                  "MatMul", "Pad", "Reshape", "Transpose")
@@ -71,13 +73,17 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
                        "percentile": CalibrationMethod.Percentile,
                        "entropy": CalibrationMethod.Entropy}
 # Chosen by measurement (docs/int8.md, ``benchmarks/bench_onnx.py --int8-study``): of MinMax,
-# Entropy and the 99.5th .. 99.999th percentiles, the one whose EPE is closest to float32 on 192
+# Entropy and the 99.5th .. 99.999th percentiles, the one whose EPE was closest to float32 on 192
 # PhoneStereo("val") pairs. For the 53.7k model (shipped 18 Dec 2026, 11:45-15:20 UTC) that is
 # the 99.999th, onnxruntime's default percentile (-0.018 px; the 99.99th, the 35.7k model's
 # choice, +0.024; the 99.9th, the earlier models', -0.046; MinMax +0.058; the 99.5th +0.554).
 # On the 65.7k model shipped since, the 99.99th is closer by 0.003 px (+0.013 against +0.016;
 # test +0.011 against +0.004), a margin below what 192 pairs resolve, so the default stays.
+# Since then the rule is ``choose_calibration``: the closest method replaces the default only
+# where the val pairs resolve its margin (a paired bootstrap interval at
+# ``CALIBRATION_CONFIDENCE`` below zero), so that the default no longer follows noise.
 DEFAULT_CALIBRATION = "percentile"
+CALIBRATION_CONFIDENCE = 0.95
 # Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
 # (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one
 # layer whose int8 error costs much (0.185 px of 48 val pairs; every other layer <= 0.02 px); on
@@ -368,6 +374,85 @@ def _evaluate_models(models: Mapping[str, object], dataset, ground_truth,
         results[name] = evaluate(pairwise_predictor(session.predictor()), dataset, ground_truth,
                                  batch_size=1)
     return results
+
+
+def pair_errors(models: Mapping[str, object], kind: str = "phone", split: str = "val",
+                root: Optional[str] = None, num_pairs: Optional[int] = None,
+                size=(320, 320), threads: int = 1) -> Dict[str, np.ndarray]:
+    """``{name: P x 2 float64}``: for each pair of ``evaluation_data(kind, split, root,
+    num_pairs, size)``, the summed end-point error over its valid pixels and their count, of
+    each deploy model in ``models`` ({name: path}); a model's pooled EPE (``int8_accuracy``) is
+    ``column 0 sum / column 1 sum``. What ``calibration_margin`` resamples."""
+    from zole.baselines import pairwise_predictor
+    from zole.evaluation import evaluate
+    from zole.metrics import disparity_metrics
+
+    dataset, ground_truth = evaluation_data(kind, split, root, num_pairs, tuple(size))
+    dataset = InMemoryCache(dataset)  # the pairs made once for every model
+    if ground_truth is None and len(dataset) and dataset[0].get("disp") is None:
+        raise ValueError(f"{kind} {split} has no ground truth: per-pair errors need it")
+    found = {}
+    for name, path in models.items():
+        rows = np.zeros((len(dataset), 2))
+
+        def record(index, sample, prediction, rows=rows):
+            truth = ground_truth[index] if ground_truth is not None else sample["disp"]
+            truth = np.asarray(truth, dtype=np.float32)
+            metrics = disparity_metrics(prediction, truth)
+            count = int(round(metrics["valid_fraction"] * truth.size))
+            rows[index] = (metrics["epe"] * count, count) if count else (0.0, 0)
+
+        session = StereoSession(path, threads=threads)
+        evaluate(pairwise_predictor(session.predictor()), dataset, ground_truth, batch_size=1,
+                 on_prediction=record)
+        found[name] = rows
+    return found
+
+
+def _pooled(errors: np.ndarray, draws: Optional[np.ndarray] = None) -> np.ndarray:
+    """The pooled EPE of P x 2 ``errors``, or of each resampling (rows of pair indices)."""
+    if draws is None:
+        return errors[:, 0].sum() / errors[:, 1].sum()
+    return errors[draws, 0].sum(axis=1) / errors[draws, 1].sum(axis=1)
+
+
+def calibration_margin(float_errors: np.ndarray, errors: np.ndarray, default_errors: np.ndarray,
+                       draws: int = 10_000, confidence: float = CALIBRATION_CONFIDENCE,
+                       seed: int = 0) -> Tuple[float, float, float]:
+    """How much closer to float32 one int8 model is than the default's: ``|EPE - EPE_float| -
+    |EPE_default - EPE_float|`` (negative: closer) on the pairs of ``pair_errors``, and the
+    two-sided ``confidence`` interval of a paired bootstrap over the pairs (the same resampled
+    pairs for the three models). Returns (observed, low, high)."""
+    count = len(float_errors)
+    if not count == len(errors) == len(default_errors):
+        raise ValueError("the three models' errors must cover the same pairs")
+
+    def margin(draw=None):
+        reference = _pooled(float_errors, draw)
+        return (np.abs(_pooled(errors, draw) - reference)
+                - np.abs(_pooled(default_errors, draw) - reference))
+
+    rng = np.random.default_rng(seed)
+    resampled = margin(rng.integers(0, count, size=(draws, count)))
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(resampled, [tail, 100 - tail])
+    return float(margin()), float(low), float(high)
+
+
+def choose_calibration(float_errors: np.ndarray, errors: Mapping[str, np.ndarray],
+                       default: str = DEFAULT_CALIBRATION, **bootstrap
+                       ) -> Tuple[str, Dict[str, Tuple[float, float, float]]]:
+    """The recipe's rule for ``DEFAULT_CALIBRATION``, from ``pair_errors`` of float32
+    (``float_errors``) and of the int8 model of each method (``errors``, ``default`` among
+    them) on the same validation pairs: the method whose EPE is closest to float32 replaces
+    ``default`` only if its ``calibration_margin`` interval lies below zero, a margin the pairs
+    resolve; otherwise ``default`` stays. Returns (the method, {method: its margin})."""
+    if default not in errors:
+        raise ValueError(f"the default calibration {default!r} is not among {sorted(errors)}")
+    margins = {method: calibration_margin(float_errors, values, errors[default], **bootstrap)
+               for method, values in errors.items()}
+    closest = min(margins, key=lambda method: margins[method][0])
+    return (closest if margins[closest][2] < 0 else default), margins
 
 
 def sensitivity_sweep(float_model, ranges: TensorsData, folder, layers: Optional[Sequence[str]]
