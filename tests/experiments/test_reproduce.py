@@ -110,6 +110,7 @@ def test_the_demo_row_is_zole_with_the_demo_presets_changes():
     assert (run.zole.pseudo_level, run.zole.target_scale, run.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
     plain = rep._mode_run(base, "zole", "OUT")
     assert (plain.zole.pseudo_level, plain.zole.target_scale, plain.proxy_max_disparity) == ("zoomed", 1.0, 32)
+    assert (run.zole.solver.lr, plain.zole.solver.lr) == (2.5e-5, 5e-5)
     assert dataclasses.replace(run, zole=plain.zole, out=plain.out, proxy_max_disparity=32) == plain
 
 

@@ -66,9 +66,10 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
         assert run.preset == "cpu" and run == dataclasses.replace(
             cpu_preset(ZoleRun()), seed=run.seed, zole=run.zole), argv
         assert (run.zole.iterations, run.image_size, run.num_target) == (360, (320, 320), 400)
-    demo = _run(["--preset", "demo"])  # make demo's: the cpu preset and two changes
+    demo = _run(["--preset", "demo"])  # make demo's: the cpu preset, two changes and its lr
     assert demo == dataclasses.replace(with_leaves(cpu_preset(ZoleRun()), DEMO_CHANGES), preset="demo")
     assert (demo.zole.pseudo_level, demo.zole.target_scale, demo.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
+    assert demo.zole.solver.lr == 2.5e-5 and cpu_preset(ZoleRun()).zole.solver.lr == 5e-5
     assert (demo.num_val, demo.num_test, zole_train.num_test_pairs(demo)) == (24, 48, 48)
     assert zole_train.num_test_pairs(dataclasses.replace(demo, num_test=None)) == 24  # --num-val's
     paper = _run(["--preset", "paper", "--seed", "1"])

@@ -3,7 +3,7 @@
 ``reproduce(config)`` runs, into ``config.out``:
 
 1. five adaptations of the pretrained model with ``zole.training.zole_train`` on one code
-   path: DispNetC-80, ZOLE-S, ZOLE, ZOLE with ``make demo``'s two changes (``VARIANTS``: not
+   path: DispNetC-80, ZOLE-S, ZOLE, ZOLE with ``make demo``'s changes (``VARIANTS``: not
    in the paper) and the Tonioni et al. (ICCV 2017)-style baseline
    (``zole.training.proxy``), each in ``OUT/runs/MODE`` (a finished run is reused, an
    interrupted one resumed, so a rerun after Ctrl-C continues);

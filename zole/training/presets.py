@@ -52,11 +52,17 @@ ZOLE_PRESETS = {
             "workers": 2, "proxy_max_disparity": 32},
 }
 
-# make demo's two changes to Algorithm 1, neither in the paper (README, "make demo"): each
-# target crop's D mapped to StereoSGBM's level and spread, searching 48 px (the 4/3 pairs'
-# disparities), and the target training pairs resized to the scale at which validation and
-# testing feed the network (320 -> 427).
-DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48}
+# make demo's two changes to Algorithm 1 and half its learning rate, none in the paper
+# (README, "make demo"): each target crop's D mapped to StereoSGBM's level and spread,
+# searching 48 px (the 4/3 pairs' disparities); the target training pairs resized to the scale
+# at which validation and testing feed the network (320 -> 427); and lr 2.5e-5, half the
+# paper's. At 5e-5, 8 times the rate at which the shipped model's pretraining ended,
+# fine-tuning on the synthetic pairs alone costs the source split 6.7% (best.pt) and 8.7%
+# (last.pt) of 3-px error; at 2.5e-5 it costs 1.9% and 2.5%, and the demo's source split loses
+# 3.9-5.1% with batch seeds 0-2 instead of 4.1-11.7% (docs/RESULTS.md, "Half the learning
+# rate").
+DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
+                "lr": 2.5e-5}
 # The cpu preset with them: what make demo runs (tools/train_zole.py --preset demo).
 ZOLE_PRESETS["demo"] = {**ZOLE_PRESETS["cpu"], **DEMO_CHANGES, "preset": "demo"}
 
