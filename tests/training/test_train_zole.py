@@ -23,7 +23,7 @@ from zole.inference import predict_tensor
 from zole.models import make_trainable
 from zole.training import zole_train
 from zole.training.engine import TrainingDiverged
-from zole.training.presets import DEMO_CHANGES
+from zole.training.presets import DEMO_CHANGES, DEMO_ITERATIONS
 from zole.training.stream import BatchStream
 from zole.training.zole_train import (ZoleRun, ZoomTeacher, cpu_preset, pseudo_ground_truth,
                                       resolve_run, train_zole)
@@ -66,8 +66,10 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
         assert run.preset == "cpu" and run == dataclasses.replace(
             cpu_preset(ZoleRun()), seed=run.seed, zole=run.zole), argv
         assert (run.zole.iterations, run.image_size, run.num_target) == (360, (320, 320), 400)
-    demo = _run(["--preset", "demo"])  # make demo's: the cpu preset, two changes and its lr
-    assert demo == dataclasses.replace(with_leaves(cpu_preset(ZoleRun()), DEMO_CHANGES), preset="demo")
+    demo = _run(["--preset", "demo"])  # make demo's: the cpu preset, two changes, its lr, 600 its
+    assert demo == dataclasses.replace(with_leaves(cpu_preset(ZoleRun()), {
+        **DEMO_CHANGES, "iterations": DEMO_ITERATIONS}), preset="demo")
+    assert demo.zole.iterations == 600 and "iterations" not in DEMO_CHANGES  # reproduce's row: 360
     assert (demo.zole.pseudo_level, demo.zole.target_scale, demo.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
     assert demo.zole.solver.lr == 2.5e-5 and cpu_preset(ZoleRun()).zole.solver.lr == 5e-5
     assert (demo.num_val, demo.num_test, zole_train.num_test_pairs(demo)) == (24, 48, 48)
@@ -76,7 +78,7 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
     assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)
     shown = " ".join(_parser().format_help().split())
     assert "(default: cpu)" in shown and "default: paper" not in shown
-    assert "--iterations ITERATIONS (default: 360; --preset paper: 10000)" in shown
+    assert "--iterations ITERATIONS (default: 360; --preset paper: 10000; --preset demo: 600)" in shown
     assert "--zoom ZOOM (default: 1.5) " in shown  # the same in both presets: said once
     assert "(default: the shipped zole_dispnetc.pt) --target" in shown  # no "(default: None)" after it
 

@@ -57,7 +57,7 @@ from zole.report import (check_section, markdown_table, plot_validation_curves, 
 from zole.experiments.scale_diversity import (format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
 from zole.experiments.zole_report import TRUTH, ground_truth_photometric
-from zole.training.presets import DEMO_CHANGES
+from zole.training.presets import DEMO_CHANGES, DEMO_ITERATIONS
 from zole.training.zole_train import ZoleRun, cpu_preset, num_test_pairs, train_zole
 
 # Table 1's adapted models, in the paper's order, and their display names.
@@ -459,8 +459,9 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
                   + ", ".join(f"`--{key.replace('_', '-')} {value:.4g}`" if isinstance(value, float)
                               else f"`--{key.replace('_', '-')} {value}`"
                               for key, value in DEMO_CHANGES.items())
-                  + " (`tools/train_zole.py --preset demo`, what `make demo` runs; not in the "
-                  "paper).\n"]
+                  + " (`tools/train_zole.py --preset demo`, what `make demo` runs, but for the "
+                  f"length of the other rows: make demo runs {DEMO_ITERATIONS} iterations; not in "
+                  "the paper).\n"]
     parts += [
         f"Synthetic-80 test: {n_synthetic} pairs.\n",
         markdown_table(best["synthetic"], SYNTHETIC_COLUMNS), "",

@@ -45,7 +45,8 @@ ZOLE_PRESETS = {
     # so two worker processes make the batches ahead while the network trains at 1 thread:
     # 0.75 s per iteration instead of 1.37 on two cores. Each worker caches what it rendered.
     # (600 iterations, what the time of 360 without workers buys, were measured with make
-    # demo's run: validation still picks iteration 360, docs/RESULTS.md.)
+    # demo's run of the 35.7k model: validation still picked iteration 360, docs/RESULTS.md;
+    # the demo preset runs 600 since the 65.7k model at its lr, below.)
     "cpu": {"preset": "cpu", "iterations": 360, "batch_size": 4, "crop": (256, 256),
             "val_every": 60, "image_size": (320, 320), "num_target": 400,
             "num_synthetic": CPU_NUM_SYNTHETIC, "num_val": 24, "num_test": 48, "threads": 1,
@@ -63,7 +64,13 @@ ZOLE_PRESETS = {
 # rate").
 DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
                 "lr": 2.5e-5}
+# make demo's run length. With DEMO_CHANGES and batch seeds 0-2, run on to 600 iterations,
+# validation picked iterations 600, 480 and 180: beyond 360 in two seeds, the rule fixed before
+# those runs for taking 600 (docs/RESULTS.md, "Half the learning rate"). tools/reproduce.py's
+# demo row keeps the cpu preset's 360, the length of the rows it is compared with.
+DEMO_ITERATIONS = 600
 # The cpu preset with them: what make demo runs (tools/train_zole.py --preset demo).
-ZOLE_PRESETS["demo"] = {**ZOLE_PRESETS["cpu"], **DEMO_CHANGES, "preset": "demo"}
+ZOLE_PRESETS["demo"] = {**ZOLE_PRESETS["cpu"], **DEMO_CHANGES, "iterations": DEMO_ITERATIONS,
+                        "preset": "demo"}
 
-__all__ = ["DEFAULT_PRESET", "CPU_NUM_SYNTHETIC", "DEMO_CHANGES", "PRETRAIN_PRESETS", "ZOLE_PRESETS"]
+__all__ = ["DEFAULT_PRESET", "CPU_NUM_SYNTHETIC", "DEMO_CHANGES", "DEMO_ITERATIONS", "PRETRAIN_PRESETS", "ZOLE_PRESETS"]

@@ -90,7 +90,7 @@ class ZoleRun(RunOptions):
     proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm: StereoSGBM's"})
     batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
-    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; demo: cpu with make demo's two changes to Algorithm 1 and half its learning rate (the flags below show its values); paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
+    preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; demo: cpu with make demo's two changes to Algorithm 1, half its learning rate and 600 iterations (the flags below show its values); paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
 
 
 def num_test_pairs(run: ZoleRun) -> Optional[int]:
