@@ -81,7 +81,10 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
 # test +0.011 against +0.004), a margin below what 192 pairs resolve, so the default stays.
 # Since then the rule is ``choose_calibration``: the closest method replaces the default only
 # where the val pairs resolve its margin (a paired bootstrap interval at
-# ``CALIBRATION_CONFIDENCE`` below zero), so that the default no longer follows noise.
+# ``CALIBRATION_CONFIDENCE`` below zero), so that the default no longer follows noise. Its first
+# run (the 65.7k model, 18 Dec 20:33 UTC, on an Intel Xeon with AVX-512 VNNI, where the same
+# models measure closer to float32 than on the AVX2 EPYC): the default +0.006 px on val, the
+# 99.99th -0.007, |margin| +0.001 (-0.015 .. +0.014): the default is the closest and stays.
 DEFAULT_CALIBRATION = "percentile"
 CALIBRATION_CONFIDENCE = 0.95
 # Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
