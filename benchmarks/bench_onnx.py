@@ -224,21 +224,20 @@ def int8_study(args, folder) -> List[str]:
     from zole.onnx.quantize import (CALIBRATION_CONFIDENCE, DEFAULT_CALIBRATION,
                                     DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS, calibrate,
                                     choose_calibration, int8_accuracy, pair_errors,
-                                    quantize_with_ranges, sensitivity_sweep)
+                                    pooled_epe, quantize_with_ranges, sensitivity_sweep)
     model = load_checkpoint(args.checkpoint)
     folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
-    ranges, paths, test_changes = {}, {}, {}
+    ranges, paths = {}, {}
     for index, method in enumerate(STUDY_METHODS):
         ranges[method] = calibrate(folded, method, DEFAULT_CALIBRATION_PAIRS)
         paths[method] = quantize_with_ranges(folded, Path(folder) / f"study_{index}.onnx",
                                              ranges[method])
-        result = int8_accuracy({"float32": folded, "int8": paths[method]}, "phone", "test")
-        test_changes[method] = result["int8"]["epe"] - result["float32"]["epe"]
+    test = int8_accuracy({"float32": folded, **paths}, "phone", "test")  # float32 run once
     errors = pair_errors({"float32": folded, **paths}, "phone", "val",
                          num_pairs=args.study_val_pairs)
     float_errors = errors.pop("float32")
     chosen, margins = choose_calibration(float_errors, errors)
-    float_val = float_errors[:, 0].sum() / float_errors[:, 1].sum()
+    float_val = pooled_epe(float_errors)
     level = f"{100 * CALIBRATION_CONFIDENCE:.0f}%"
     lines = [f"Calibration on {DEFAULT_CALIBRATION_PAIRS} PhoneStereo('train') pairs; "
              f"float layers {list(DEFAULT_FLOAT_LAYERS)}; EPE change of int8 against float32 "
@@ -248,11 +247,11 @@ def int8_study(args, folder) -> List[str]:
              "", f"| calibration | phone val | vs {DEFAULT_CALIBRATION} ({level} interval) "
              "| phone test |", "|---|---:|---:|---:|"]
     for method in STUDY_METHODS:
-        values = errors[method]
-        change = values[:, 0].sum() / values[:, 1].sum() - float_val
+        change = pooled_epe(errors[method]) - float_val
+        test_change = test[method]["epe"] - test["float32"]["epe"]
         observed, low, high = margins[method]
         lines.append(f"| {method} | {change:+.3f} | {observed:+.3f} ({low:+.3f} .. {high:+.3f})"
-                     f" | {test_changes[method]:+.3f} |")
+                     f" | {test_change:+.3f} |")
     closest = min(margins, key=lambda method: margins[method][0])
     rule = ("The rule (zole.onnx.quantize.choose_calibration): the method closest to float32 "
             "on val replaces the default only if its interval lies below zero. ")

@@ -358,3 +358,21 @@ def test_photometric_metrics_of_a_true_shift():
     half = photometric_metrics(left, right, disp + 0.5)
     assert pair["psnr"] == pytest.approx((half["psnr"] + wrong["psnr"]) / 2, abs=1e-9)
     assert pair["ssim"] == pytest.approx((half["ssim"] + wrong["ssim"]) / 2, abs=1e-9)
+
+
+def test_evaluate_reports_each_pairs_share_of_the_pooled_epe():
+    from zole.data.sample import make_sample
+    from zole.evaluation import evaluate
+
+    rng = np.random.default_rng(0)
+    image = lambda: rng.integers(0, 256, (16, 20, 3), dtype=np.uint8)  # noqa: E731
+    truths = [np.full((16, 20), 2.0, np.float32), np.full((16, 20), 6.0, np.float32)]
+    truths[1][:8] = np.nan  # half of the second pair invalid
+    dataset = [make_sample(image(), image(), truth, f"p{i}", "target")
+               for i, truth in enumerate(truths)]
+    predict = lambda left, right: torch.full((left.shape[0], 1, 16, 20), 3.0)  # noqa: E731
+    seen = {}
+    result = evaluate(predict, dataset, batch_size=2,
+                      on_pair_error=lambda index, epe_sum, count: seen.update({index: (epe_sum, count)}))
+    assert seen == {0: (pytest.approx(320.0), 320), 1: (pytest.approx(480.0), 160)}
+    assert result["epe"] == pytest.approx(800.0 / 480)  # the rows pooled

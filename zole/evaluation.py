@@ -44,11 +44,14 @@ def model_predictor(model, zoom: float = 1.0, resolution=None, device=None,
 
 
 def evaluate(predict: Callable, dataset, ground_truth=None, batch_size: int = 4,
-             progress: bool = False, on_prediction: Optional[Callable] = None) -> Dict[str, float]:
+             progress: bool = False, on_prediction: Optional[Callable] = None,
+             on_pair_error: Optional[Callable] = None) -> Dict[str, float]:
     """Mean PSNR/SSIM (synthesised left image) and pooled EPE/3px/D1 (if ground truth).
 
     ``ground_truth``: indexable of H x W disparities (NaN invalid), aligned with ``dataset``;
-    when None, the samples' own ``disp`` is used where present.
+    when None, the samples' own ``disp`` is used where present. ``on_prediction(index,
+    sample, disparity)`` sees every prediction; ``on_pair_error(index, epe_sum, valid_count)``
+    each pair's share of the pooled EPE (pairs with ground truth only).
     """
     psnrs, ssims = [], []
     pooled = {"epe": 0.0, "3px": 0.0, "d1": 0.0}
@@ -80,6 +83,8 @@ def evaluate(predict: Callable, dataset, ground_truth=None, batch_size: int = 4,
                 gt = np.asarray(gt, dtype=np.float32)
                 metrics = disparity_metrics(pred[row, 0].numpy(), gt)
                 count = int(round(metrics["valid_fraction"] * gt.size))
+                if on_pair_error is not None:
+                    on_pair_error(i, metrics["epe"] * count if count else 0.0, count)
                 if count:
                     valid_pixels += count
                     for key in pooled:

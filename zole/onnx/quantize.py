@@ -33,11 +33,12 @@ and the sweep.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import tempfile
 from pathlib import Path
-from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import onnx
@@ -60,7 +61,7 @@ __all__ = ["DEFAULT_CALIBRATION_PAIRS", "QUANTIZED_OPS", "CALIBRATION_METHODS",
            "DEFAULT_CALIBRATION", "DEFAULT_FLOAT_LAYERS", "CalibrationReader",
            "PhoneCalibrationReader", "calibration_reader",
            "float_nodes", "quantizable_layers", "integer_data_movement", "calibrate",
-           "quantize_with_ranges", "quantize_int8", "int8_accuracy", "pair_errors",
+           "quantize_with_ranges", "quantize_int8", "int8_accuracy", "pair_errors", "pooled_epe",
            "calibration_margin", "choose_calibration", "CALIBRATION_CONFIDENCE",
            "sensitivity_sweep"]
 
@@ -365,8 +366,9 @@ def int8_accuracy(models: Mapping[str, object], kind: str = "phone", split: str 
     return _evaluate_models(models, dataset, ground_truth, threads)
 
 
-def _evaluate_models(models: Mapping[str, object], dataset, ground_truth,
-                     threads: int = 1) -> Dict[str, Dict[str, float]]:
+def _evaluate_models(models: Mapping[str, object], dataset, ground_truth, threads: int = 1,
+                     on_pair_error: Optional[Callable] = None) -> Dict[str, Dict[str, float]]:
+    """``evaluate`` of each model; ``on_pair_error(name, index, epe_sum, count)`` if given."""
     # Imported here: zole.evaluation imports the PyTorch side, which the quantiser does not need.
     from zole.baselines import pairwise_predictor
     from zole.evaluation import evaluate
@@ -374,8 +376,9 @@ def _evaluate_models(models: Mapping[str, object], dataset, ground_truth,
     results = {}
     for name, path in models.items():
         session = StereoSession(path, threads=threads)
+        hook = None if on_pair_error is None else functools.partial(on_pair_error, name)
         results[name] = evaluate(pairwise_predictor(session.predictor()), dataset, ground_truth,
-                                 batch_size=1)
+                                 batch_size=1, on_pair_error=hook)
     return results
 
 
@@ -385,37 +388,25 @@ def pair_errors(models: Mapping[str, object], kind: str = "phone", split: str = 
     """``{name: P x 2 float64}``: for each pair of ``evaluation_data(kind, split, root,
     num_pairs, size)``, the summed end-point error over its valid pixels and their count, of
     each deploy model in ``models`` ({name: path}); a model's pooled EPE (``int8_accuracy``) is
-    ``column 0 sum / column 1 sum``. What ``calibration_margin`` resamples."""
-    from zole.baselines import pairwise_predictor
-    from zole.evaluation import evaluate
-    from zole.metrics import disparity_metrics
-
+    ``pooled_epe`` of its rows. What ``calibration_margin`` resamples."""
     dataset, ground_truth = evaluation_data(kind, split, root, num_pairs, tuple(size))
     dataset = InMemoryCache(dataset)  # the pairs made once for every model
-    if ground_truth is None and len(dataset) and dataset[0].get("disp") is None:
+    found = {name: np.zeros((len(dataset), 2)) for name in models}
+
+    def record(name, index, epe_sum, count):
+        found[name][index] = (epe_sum, count)
+
+    results = _evaluate_models(models, dataset, ground_truth, threads, record)
+    if any("epe" not in result for result in results.values()):
         raise ValueError(f"{kind} {split} has no ground truth: per-pair errors need it")
-    found = {}
-    for name, path in models.items():
-        rows = np.zeros((len(dataset), 2))
-
-        def record(index, sample, prediction, rows=rows):
-            truth = ground_truth[index] if ground_truth is not None else sample["disp"]
-            truth = np.asarray(truth, dtype=np.float32)
-            metrics = disparity_metrics(prediction, truth)
-            count = int(round(metrics["valid_fraction"] * truth.size))
-            rows[index] = (metrics["epe"] * count, count) if count else (0.0, 0)
-
-        session = StereoSession(path, threads=threads)
-        evaluate(pairwise_predictor(session.predictor()), dataset, ground_truth, batch_size=1,
-                 on_prediction=record)
-        found[name] = rows
     return found
 
 
-def _pooled(errors: np.ndarray, draws: Optional[np.ndarray] = None) -> np.ndarray:
-    """The pooled EPE of P x 2 ``errors``, or of each resampling (rows of pair indices)."""
+def pooled_epe(errors: np.ndarray, draws: Optional[np.ndarray] = None):
+    """The pooled EPE of P x 2 ``pair_errors`` rows, or of each resampling (rows of pair
+    indices) as an array."""
     if draws is None:
-        return errors[:, 0].sum() / errors[:, 1].sum()
+        return float(errors[:, 0].sum() / errors[:, 1].sum())
     return errors[draws, 0].sum(axis=1) / errors[draws, 1].sum(axis=1)
 
 
@@ -431,9 +422,9 @@ def calibration_margin(float_errors: np.ndarray, errors: np.ndarray, default_err
         raise ValueError("the three models' errors must cover the same pairs")
 
     def margin(draw=None):
-        reference = _pooled(float_errors, draw)
-        return (np.abs(_pooled(errors, draw) - reference)
-                - np.abs(_pooled(default_errors, draw) - reference))
+        reference = pooled_epe(float_errors, draw)
+        return (np.abs(pooled_epe(errors, draw) - reference)
+                - np.abs(pooled_epe(default_errors, draw) - reference))
 
     rng = np.random.default_rng(seed)
     resampled = margin(rng.integers(0, count, size=(draws, count)))
