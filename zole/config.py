@@ -63,6 +63,9 @@ class GraphConfig:
 # Training modes of tools/train_zole.py: the paper's method, its two ablations (Section 5.1)
 # and the Tonioni et al. (ICCV 2017)-style baseline (zole.training.proxy).
 ZOLE_MODES: Tuple[str, ...] = ("zole", "zole-s", "dispnetc-80", "tonioni")
+# fixed: the paper's constant rate; cosine: lr x (1 + cos(pi t / T)) / 2 over the run's T
+# iterations (Loshchilov & Hutter's SGDR schedule without restarts; not in the paper)
+LR_POLICIES: Tuple[str, ...] = ("fixed", "cosine")
 # How the graph term is weighed against the per-pixel L1 (zole.training.zole_train).
 GRAPH_NORMALIZATIONS: Tuple[str, ...] = ("patch", "pixel")
 # The level of the zoomed pseudo ground truth D (ZoleConfig.pseudo_level).
@@ -146,5 +149,14 @@ class ZoleConfig:
                 "(1: as they are, the paper; 1.333 = --test-scale trains the target term at "
                 "the scale at which validation and testing feed the network; not in the paper, "
                 "measured in docs/RESULTS.md)"})
+    synthetic_scale: float = field(default=1.0, metadata={
+        "help": "synthetic training pairs are resized by this factor before the crops are "
+                "drawn (1: as they are, the paper; 1.333 = --test-scale shows the network the "
+                "synthetic disparities at the scale at which the source test split feeds it; "
+                "not in the paper, measured in docs/RESULTS.md)"})
     graph: GraphConfig = field(default_factory=GraphConfig)
     solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))
+    lr_policy: str = field(default="fixed", metadata={
+        "choices": LR_POLICIES,
+        "help": "fixed: --lr at every iteration (the paper); cosine: --lr decayed to 0 at the "
+                "last iteration along half a cosine (not in the paper, docs/RESULTS.md)"})

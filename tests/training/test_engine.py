@@ -13,7 +13,8 @@ from zole.checkpoint import read_checkpoint
 from zole.cli import UserError
 from zole.models import build_model
 from zole.training.engine import (LOCK_FILE, RESUMABLE, RunFolder, Trainer, TrainingDiverged,
-                                  build_optimizer, recipe_differences, rewrite_log)
+                                  build_optimizer, cosine_learning_rate, recipe_differences,
+                                  rewrite_log)
 from zole.config import AdamConfig
 
 
@@ -192,3 +193,12 @@ def test_recipe_differences_name_the_flags_and_allow_the_schedule():
     changed["new_field"] = 3  # a setting the run did not record: not compared
     assert recipe_differences(saved, changed, RESUMABLE) == [
         "--batch-size 4 (the run) vs 8 (now)", "--lr 0.0004 (the run) vs 0.001 (now)"]
+
+
+def test_the_cosine_schedule_starts_at_the_rate_halves_midway_and_ends_at_zero():
+    rates = [cosine_learning_rate(2e-5, it, 8) for it in range(9)]
+    assert rates[0] == 2e-5 and rates[4] == pytest.approx(1e-5) and rates[8] == pytest.approx(0.0, abs=1e-20)
+    assert all(a > b for a, b in zip(rates, rates[1:]))  # strictly decreasing
+    assert rates[2] == pytest.approx(2e-5 * (1 + 2 ** -0.5) / 2)  # cos(pi / 4)
+    with pytest.raises(ValueError, match="iterations must be > 0"):
+        cosine_learning_rate(1e-4, 0, 0)

@@ -154,6 +154,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--resume", "--overwrite"], "--resume and --overwrite"),
     (["--target-scale", "0"], "--target-scale must be > 0, got 0.0"),
     (["--target-scale", "0.5"], "--crop 64 64 is larger than the target pairs at --target-scale 0.5 (48 x 64)"),
+    (["--synthetic-scale", "-1"], "--synthetic-scale must be > 0, got -1.0"),
+    (["--synthetic-scale", "0.5"], "--crop 64 64 is larger than the synthetic pairs at --synthetic-scale 0.5 (48 x 64)"),
 ])
 def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
     out = tmp_path / "out"
@@ -166,6 +168,14 @@ def test_an_unknown_pseudo_level_is_refused_through_the_api(tiny_checkpoint, tin
     run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))  # argparse's choices guard the CLI
     run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, pseudo_level="median"))
     with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, sgbm, got 'median'"):
+        train_zole(run, argv=["test"], progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_unknown_lr_policy_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))
+    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, lr_policy="step"))
+    with pytest.raises(UserError, match="^--lr-policy must be one of fixed, cosine, got 'step'"):
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "out").exists()
 
@@ -718,6 +728,23 @@ def test_target_scale_trains_on_the_target_pairs_resized(tiny_checkpoint, tiny_a
     assert json.loads((tmp_path / "out" / "config.json").read_text())["zole"]["target_scale"] == 1.5
 
 
+def test_synthetic_scale_trains_on_the_synthetic_pairs_resized(tiny_checkpoint, tiny_args, tmp_path):
+    # the synthetic pairs are resized to 1.5 x 96 x 128 = 144 x 192 before the crops, their
+    # disparity multiplied by 1.5; the target pairs stay as they are
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out", "--iterations", "1",
+                         "--synthetic-scale", "1.5", "--target-fraction", "0.5"))
+    train, _, _ = zole_train._datasets(run)
+    sizes = {(train[i]["domain"], train[i]["left"].shape[:2]) for i in range(len(train))}
+    assert sizes == {("target", (64, 64)), ("synthetic", (64, 64))}
+    inner = train.synthetic.dataset.dataset.dataset  # RandomCrop(Augment(Cache(Rescale(...))))
+    native = inner.dataset.dataset[0]
+    assert inner[0]["left"].shape == (144, 192, 3) and native["left"].shape == (96, 128, 3)
+    assert np.nanmax(inner[0]["disp"]) == pytest.approx(1.5 * np.nanmax(native["disp"]), rel=0.05)
+    assert train.target.dataset.dataset[0]["left"].shape == (96, 128, 3)
+    train_zole(run, argv=["test"], progress=False)
+    assert json.loads((tmp_path / "out" / "config.json").read_text())["zole"]["synthetic_scale"] == 1.5
+
+
 def _same_batch(a, b):
     assert a.keys() == b.keys()
     for key, value in a.items():
@@ -752,3 +779,15 @@ def test_a_run_with_workers_is_the_run_without(tiny_checkpoint, tiny_args, tmp_p
         weights[workers] = read_checkpoint(out / "last.pt")["state_dict"]
     for name, value in weights[0].items():
         assert torch.equal(value, weights[2][name]), name
+
+
+@pytest.mark.parametrize("policy", ["fixed", "cosine"])
+def test_the_learning_rate_policy_sets_each_logged_rate(tiny_checkpoint, tiny_args, tmp_path, policy):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "4", "--lr", "1e-5",
+                         "--lr-policy", policy))
+    train_zole(run, argv=["test"], progress=False)
+    rates = [json.loads(line)["lr"] for line in open(tmp_path / "log.jsonl")]
+    # the log's iteration i ran at the policy's rate of step i - 1 (0-based steps 0..3 of 4)
+    expected = {"fixed": [1e-5] * 4,
+                "cosine": [1e-5 * (1 + math.cos(math.pi * step / 4)) / 2 for step in range(4)]}[policy]
+    assert rates == pytest.approx(expected)

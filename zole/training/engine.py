@@ -91,6 +91,15 @@ def learning_rate(base_lr: float, iteration: int, steps: Sequence[int], gamma: f
     return base_lr * gamma ** sum(1 for step in steps if iteration >= step)
 
 
+def cosine_learning_rate(base_lr: float, iteration: int, iterations: int) -> float:
+    """base_lr decayed along half a cosine from ``iteration`` 0 to 0 at ``iterations``
+    (Loshchilov & Hutter, SGDR, without restarts)."""
+    if iterations <= 0:
+        raise ValueError(f"iterations must be > 0, got {iterations}")
+    progress = min(max(iteration / iterations, 0.0), 1.0)
+    return base_lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
 class _StopFlag:
     """SIGINT (Ctrl-C) and SIGTERM (``kill``, a scheduler's time limit) set a flag that the loop
     reads between iterations: a stop never lands in the middle of an optimizer step, so last.pt

@@ -52,7 +52,7 @@ from zole.baselines.ad_census import left_right_consistency
 from zole.baselines.predictor import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
-from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
+from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, LR_POLICIES, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, Rescale, SyntheticAugment
 from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
@@ -62,7 +62,7 @@ from zole.models import make_trainable
 from zole.pt_format import model_with_weights
 from zole.evaluation import evaluate, model_predictor
 
-from .engine import all_finite, build_optimizer, finite_predictions
+from .engine import all_finite, build_optimizer, cosine_learning_rate, finite_predictions
 from .launch import RunOptions, RunParts, launch
 from .losses import full_resolution
 from .presets import DEFAULT_PRESET, ZOLE_PRESETS
@@ -147,6 +147,8 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--lr must be > 0, got {cfg.solver.lr}")
     if cfg.pseudo_level not in PSEUDO_LEVELS:
         raise UserError(f"--pseudo-level must be one of {', '.join(PSEUDO_LEVELS)}, got {cfg.pseudo_level!r}")
+    if cfg.lr_policy not in LR_POLICIES:
+        raise UserError(f"--lr-policy must be one of {', '.join(LR_POLICIES)}, got {cfg.lr_policy!r}")
     if cfg.batch_mix not in BATCH_MIXES:
         raise UserError(f"--batch-mix must be one of {', '.join(BATCH_MIXES)}, got {cfg.batch_mix!r}")
     if cfg.batch_mix == "fraction":
@@ -154,7 +156,8 @@ def _check(run: ZoleRun) -> None:
             fraction_block(cfg.target_fraction)  # raises unless 0 < F < 1
         except ValueError as error:  # it names its argument; the user knows the flag
             raise UserError(f"--{str(error).replace('target_fraction', 'target-fraction', 1)}") from None
-    for flag, value in (("--test-scale", cfg.test_scale), ("--target-scale", cfg.target_scale)):
+    for flag, value in (("--test-scale", cfg.test_scale), ("--target-scale", cfg.target_scale),
+                        ("--synthetic-scale", cfg.synthetic_scale)):
         if not (math.isfinite(value) and value > 0):
             raise UserError(f"{flag} must be > 0, got {value}")
     if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
@@ -165,10 +168,13 @@ def _check(run: ZoleRun) -> None:
     if any(c > s for c, s in zip(cfg.crop, run.image_size)) and run.target in ("phone",):
         raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]} is larger than --image-size "
                         f"{run.image_size[0]} {run.image_size[1]}")
-    scaled = [round(s * cfg.target_scale) for s in run.image_size]
-    if any(c > s for c, s in zip(cfg.crop, scaled)) and run.target in ("phone",):
-        raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]} is larger than the target pairs at "
-                        f"--target-scale {cfg.target_scale:g} ({scaled[0]} x {scaled[1]})")
+    for kind, flag, factor, embedded in (("target", "--target-scale", cfg.target_scale, ("phone",)),
+                                         ("synthetic", "--synthetic-scale", cfg.synthetic_scale,
+                                          ("synthetic", "synthetic-80"))):
+        scaled = [round(s * factor) for s in run.image_size]
+        if any(c > s for c, s in zip(cfg.crop, scaled)) and getattr(run, kind) in embedded:
+            raise UserError(f"--crop {cfg.crop[0]} {cfg.crop[1]} is larger than the {kind} pairs "
+                            f"at {flag} {factor:g} ({scaled[0]} x {scaled[1]})")
 
 
 def _warn(run: ZoleRun) -> None:
@@ -188,6 +194,8 @@ def _datasets(run: ZoleRun):
     draws = _draw_seed(run)
     synthetic = make_dataset(run.synthetic, "train", run.synthetic_root, run.num_synthetic,
                              run.image_size, run.seed, domain="synthetic")
+    if cfg.synthetic_scale != 1.0:
+        synthetic = Rescale(synthetic, cfg.synthetic_scale)
     synthetic = RandomCrop(SyntheticAugment(InMemoryCache(synthetic), seed=draws), cfg.crop, seed=draws)
     if cfg.mode == "dispnetc-80":
         train, shuffle = synthetic, True
@@ -508,6 +516,13 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
     return step
 
 
+def zole_learning_rate(cfg: ZoleConfig):
+    """The learning rate of each iteration under ``cfg.lr_policy``."""
+    if cfg.lr_policy == "cosine":
+        return lambda it: cosine_learning_rate(cfg.solver.lr, it, cfg.iterations)
+    return lambda it: cfg.solver.lr
+
+
 def _photometric(metrics: dict) -> dict:
     """The paper's validation criterion: PSNR (and SSIM) of the synthesised left image."""
     return {"psnr": metrics["psnr"], "ssim": metrics["ssim"]}
@@ -540,7 +555,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
     }
     teacher = ZoomTeacher(model, cfg.teacher_every)
     return RunParts(model, optimizer, lambda ddp_model: make_step(run, model, ddp_model, stream, dist_info, teacher),
-                    cfg.iterations, lambda it: cfg.solver.lr,
+                    cfg.iterations, zole_learning_rate(cfg),
                     validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
                     val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
                     metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close)
@@ -548,6 +563,6 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 __all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
-           "left_right_checked", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
+           "left_right_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
            "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
            "SGBM_AGREEMENT_PIXELS", "ZoomTeacher"]
