@@ -72,8 +72,9 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
     assert demo.zole.iterations == 600 and "iterations" not in DEMO_CHANGES  # reproduce's row: 360
     assert (demo.zole.pseudo_level, demo.zole.target_scale, demo.proxy_max_disparity) == ("sgbm", 4 / 3, 48)
     assert demo.zole.solver.lr == 2.5e-5 and cpu_preset(ZoleRun()).zole.solver.lr == 5e-5
-    assert (demo.num_val, demo.num_test, zole_train.num_test_pairs(demo)) == (24, 48, 48)
-    assert zole_train.num_test_pairs(dataclasses.replace(demo, num_test=None)) == 24  # --num-val's
+    assert (demo.num_val, demo.num_test, zole_train.num_test_pairs(demo)) == (96, 48, 48)
+    assert (demo.zole.synthetic_scale, demo.zole.val_every) == (4 / 3, 120)
+    assert zole_train.num_test_pairs(dataclasses.replace(demo, num_test=None)) == 96  # --num-val's
     paper = _run(["--preset", "paper", "--seed", "1"])
     assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)
     shown = " ".join(_parser().format_help().split())

@@ -177,7 +177,8 @@ RUN_FILES = ("last.pt", "best.pt", "log.jsonl", "validation.jsonl")
 LOCK_FILE = "train.lock"
 # The settings a --resume may change; every other one must be the run's, since it changes the
 # result. The schedule (--iterations, --lr-steps) is how a time-limited run is shortened:
-# --resume --iterations 4400 --lr-steps 4000 4200. --val-every changes when the run validates
+# --resume --iterations 4400 --lr-steps 4000 4200 (under train_zole.py's --lr-policy cosine a
+# new --iterations reshapes the rest of the decay: the run then ends at rate 0 at the new end). --val-every changes when the run validates
 # and checkpoints, never its weights (each batch and augmentation is a function of the
 # iteration, and validation draws no random numbers), so best.pt is the best of the
 # validations that ran. --threads, --device and --out say where it runs (threads and devices

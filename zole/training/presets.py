@@ -62,8 +62,14 @@ ZOLE_PRESETS = {
 # (last.pt) of 3-px error; at 2.5e-5 it costs 1.9% and 2.5%, and the demo's source split loses
 # 3.9-5.1% with batch seeds 0-2 instead of 4.1-11.7% (docs/RESULTS.md, "Half the learning
 # rate").
+#
+# Since 24 Dec 2026 also: the synthetic training pairs resized to the same scale (the source
+# split's largest disparities, 43-64 px in the network at the 4/3 feed, were forgotten
+# otherwise), and validation on 96 pairs every 120 iterations instead of 24 every 60 (24 pairs
+# picked best.pt noisily). Adopted by a rule written before the runs, on batch seeds 3-5 that
+# the choice had not been made on (docs/RESULTS.md, "The source split's loss").
 DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
-                "lr": 2.5e-5}
+                "lr": 2.5e-5, "synthetic_scale": 4 / 3, "num_val": 96, "val_every": 120}
 # make demo's run length. With DEMO_CHANGES and batch seeds 0-2, run on to 600 iterations,
 # validation picked iterations 600, 480 and 180: beyond 360 in two seeds, the rule fixed before
 # those runs for taking 600 (docs/RESULTS.md, "Half the learning rate"). tools/reproduce.py's
