@@ -18,9 +18,10 @@ $(STAMP): requirements.txt setup.py zole/commands.py
 
 # make demo runs the demo preset: the cpu preset with two changes to Algorithm 1, half its
 # learning rate and 600 iterations (zole/training/presets.py, README "make demo"): each target
-# crop's D mapped to StereoSGBM's level and spread, the target pairs resized to the scale at
-# which validation and testing feed the network (320 -> 427), and lr 2.5e-5. `make demo
-# DEMO_PRESET=cpu` runs Algorithm 1 as published (360 iterations).
+# crop's D mapped to StereoSGBM's level and spread, the target and synthetic pairs resized to
+# the scale at which validation and testing feed the network (320 -> 427), lr 2.5e-5, and
+# validation on 96 pairs every 120 iterations. `make demo DEMO_PRESET=cpu` runs Algorithm 1 as
+# published (360 iterations).
 DEMO_PRESET ?= demo
 
 test: $(STAMP)

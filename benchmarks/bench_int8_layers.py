@@ -125,7 +125,7 @@ def main():
     print(f"onnxruntime {onnxruntime.__version__}; {model.arch} width {model.width:g}, "
           f"{args.size}² pair; 1 thread, CPU time, medians of {args.repeats} interleaved calls")
     print()
-    print("| layer | input | k/s | GEMM M x K x N | float32 Conv ms | int8 QLinearConv ms | "
+    print("| layer | input N x C x H x W | k/s | GEMM M x K x N | float32 Conv ms | int8 QLinearConv ms | "
           "Conv ratio | GEMM alone ratio | float32 GFLOP/s | int8 GOP/s |")
     print("|---|---|---|---|---:|---:|---:|---:|---:|---:|")
     totals: Dict[str, float] = {"float": 0.0, "int8": 0.0, "gemm_float": 0.0, "gemm_int8": 0.0}
@@ -134,7 +134,7 @@ def main():
         _, cpu = interleaved({"float": lambda: float_session.run(None, float_feed),
                               "int8": lambda: int8_session.run(None, int8_feed)}, args.repeats)
         out = float_session.run(None, float_feed)[0].shape
-        m = out[2] * out[3]
+        m = out[0] * out[2] * out[3]
         k = module.in_channels * module.kernel_size[0] * module.kernel_size[1]
         n = module.out_channels
         (gf, gf_feed), (gi, gi_feed) = gemm_sessions(m, k, n, rng)
@@ -144,7 +144,7 @@ def main():
         for key, value in (("float", cpu["float"]), ("int8", cpu["int8"]),
                            ("gemm_float", gemm["float"]), ("gemm_int8", gemm["int8"])):
             totals[key] += value
-        print(f"| {name} | {shape[1]}x{shape[2]}x{shape[3]} | {module.kernel_size[0]}/"
+        print(f"| {name} | {'x'.join(map(str, shape))} | {module.kernel_size[0]}/"
               f"{module.stride[0]} | {m}x{k}x{n} | {1e3 * cpu['float']:.2f} | "
               f"{1e3 * cpu['int8']:.2f} | {cpu['float'] / cpu['int8']:.2f}x | "
               f"{gemm['float'] / gemm['int8']:.2f}x | {flops / cpu['float'] / 1e9:.0f} | "
