@@ -111,7 +111,10 @@ def test_the_demo_row_is_zole_with_the_demo_presets_changes():
     plain = rep._mode_run(base, "zole", "OUT")
     assert (plain.zole.pseudo_level, plain.zole.target_scale, plain.proxy_max_disparity) == ("zoomed", 1.0, 32)
     assert (run.zole.solver.lr, plain.zole.solver.lr) == (2.5e-5, 5e-5)
-    assert dataclasses.replace(run, zole=plain.zole, out=plain.out, proxy_max_disparity=32) == plain
+    assert (run.zole.synthetic_scale, plain.zole.synthetic_scale) == (4 / 3, 1.0)
+    assert (run.num_val, run.zole.val_every) == (96, 120) and run.num_val != plain.num_val
+    assert dataclasses.replace(run, zole=plain.zole, out=plain.out, proxy_max_disparity=32,
+                               num_val=plain.num_val) == plain
 
 
 def test_cli_help_and_user_error(tmp_path):
