@@ -5,36 +5,38 @@ For each ``nn.Conv2d`` of the model, at the shape it runs at in a ``--size`` pai
 one-node onnxruntime graphs: ``Conv`` (float32) and ``QLinearConv`` (uint8 activations, int8
 per-channel weights, as ``zole.onnx.quantize``'s recipe makes it), 1 thread, CPU time, medians
 of ``--repeats`` interleaved calls. Beside each layer, a ``MatMul`` / ``QLinearMatMul`` of the
-same im2col GEMM shape (M = output pixels, K = in_channels x k x k, N = out_channels) gives
-what the GEMM alone achieves at that shape. The table says, per layer, whether int8's loss
-lies in the GEMM's shape (a small GEMM's fixed costs: packing, requantisation) or around it
-(im2col, layout). The whole-graph ratio of ``bench_onnx.py`` is the weighted sum of these.
+same im2col GEMM shape (M = batch x output pixels, K = in_channels x k x k, N = out_channels;
+``bench_onnx.gemm_sessions``) gives what the GEMM alone achieves at that shape. The table says,
+per layer, whether int8's loss lies in the GEMM's shape (a small GEMM's fixed costs) or around
+it (im2col, requantisation, layout). A layer alone is not the layer inside the deploy graph:
+docs/int8.md measures a case where the two disagree.
 
-    .venv/bin/python benchmarks/bench_int8_layers.py [--size 768] [--width 0.25]
-                                                     [--checkpoint CKPT] [--repeats 5]
+    .venv/bin/python benchmarks/bench_int8_layers.py [--size 768] [--checkpoint CKPT]
+                                                     [--repeats 5]
 """
 from __future__ import annotations
 
 import argparse
-from typing import Dict, List, Tuple
+from typing import Dict
 
 import numpy as np
 import onnxruntime
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
-from bench_onnx import cpu_description, interleaved
+from bench_onnx import cpu_description, gemm_sessions, interleaved, one_node_session
 from zole.checkpoint import load_checkpoint
 from zole.models import DispNetC
 
 
-def conv_shapes(model: DispNetC, size: int) -> List[Tuple[str, torch.nn.Conv2d, Tuple[int, ...]]]:
-    """(name, module, input shape N C H W) of every Conv2d in one forward of a size x size pair,
-    in the order they run (the two towers' shared convolutions once per view)."""
-    seen: List[Tuple[str, torch.nn.Conv2d, Tuple[int, ...]]] = []
+def conv_shapes(model: DispNetC, size: int):
+    """(name, module, input shape, output shape), both N C H W, of every Conv2d in one forward
+    of a size x size pair, in the order they run."""
+    seen = []
     names = {module: name for name, module in model.named_modules()}
     hooks = [module.register_forward_hook(
-        lambda module, inputs, output: seen.append((names[module], module, tuple(inputs[0].shape))))
+        lambda module, inputs, output: seen.append(
+            (names[module], module, tuple(inputs[0].shape), tuple(output.shape))))
         for module in model.modules() if isinstance(module, torch.nn.Conv2d)]
     try:
         image = torch.zeros(1, 3, size, size)
@@ -46,23 +48,15 @@ def conv_shapes(model: DispNetC, size: int) -> List[Tuple[str, torch.nn.Conv2d, 
     return seen
 
 
-def _session(graph) -> onnxruntime.InferenceSession:
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=9)
-    options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads = 1
-    return onnxruntime.InferenceSession(model.SerializeToString(), options,
-                                        providers=["CPUExecutionProvider"])
-
-
-def _scalars(prefix: str, out_channels: int):
-    """The quantisation parameters of one QLinear node: uint8 activations (scale, zero 128),
-    int8 symmetric per-channel weights."""
-    return [numpy_helper.from_array(np.array(0.02, np.float32), f"{prefix}xs"),
-            numpy_helper.from_array(np.array(128, np.uint8), f"{prefix}xz"),
-            numpy_helper.from_array(np.full(out_channels, 0.003, np.float32), f"{prefix}ws"),
-            numpy_helper.from_array(np.zeros(out_channels, np.int8), f"{prefix}wz"),
-            numpy_helper.from_array(np.array(0.05, np.float32), f"{prefix}ys"),
-            numpy_helper.from_array(np.array(128, np.uint8), f"{prefix}yz")]
+def _quantisation_parameters(out_channels: int):
+    """QLinearConv's scales and zero points: uint8 activations (zero 128), int8 symmetric
+    per-channel weights."""
+    return [numpy_helper.from_array(np.array(0.02, np.float32), "xs"),
+            numpy_helper.from_array(np.array(128, np.uint8), "xz"),
+            numpy_helper.from_array(np.full(out_channels, 0.003, np.float32), "ws"),
+            numpy_helper.from_array(np.zeros(out_channels, np.int8), "wz"),
+            numpy_helper.from_array(np.array(0.05, np.float32), "ys"),
+            numpy_helper.from_array(np.array(128, np.uint8), "yz")]
 
 
 def conv_sessions(module: torch.nn.Conv2d, shape, rng):
@@ -86,29 +80,11 @@ def conv_sessions(module: torch.nn.Conv2d, shape, rng):
         [x_info(TensorProto.UINT8)], [y_info(TensorProto.UINT8)],
         [numpy_helper.from_array(rng.integers(-127, 128, weight.shape, dtype=np.int8), "w"),
          numpy_helper.from_array(rng.integers(-1000, 1000, out_channels, dtype=np.int32), "b")]
-        + _scalars("", out_channels))
+        + _quantisation_parameters(out_channels))
     x_float = rng.standard_normal(shape).astype(np.float32)
     x_int8 = rng.integers(0, 256, shape, dtype=np.uint8)
-    return (_session(float_graph), {"x": x_float}), (_session(int8_graph), {"x": x_int8})
-
-
-def gemm_sessions(m: int, k: int, n: int, rng):
-    """float32 MatMul and u8 x s8 QLinearMatMul of an (m x k) by (k x n) product."""
-    scalars = [numpy_helper.from_array(np.array(value, dtype), name) for name, value, dtype in (
-        ("sa", 0.02, np.float32), ("za", 128, np.uint8), ("sb", 0.01, np.float32),
-        ("zb", 0, np.int8), ("sy", 0.5, np.float32), ("zy", 128, np.uint8))]
-    float_graph = helper.make_graph(
-        [helper.make_node("MatMul", ["a", "b"], ["y"])], "gemm",
-        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])],
-        [numpy_helper.from_array(rng.standard_normal((k, n)).astype(np.float32), "b")])
-    int8_graph = helper.make_graph(
-        [helper.make_node("QLinearMatMul", ["a", "sa", "za", "b", "sb", "zb", "sy", "zy"], ["y"])],
-        "qgemm", [helper.make_tensor_value_info("a", TensorProto.UINT8, [m, k])],
-        [helper.make_tensor_value_info("y", TensorProto.UINT8, [m, n])],
-        [numpy_helper.from_array(rng.integers(-127, 128, (k, n), dtype=np.int8), "b")] + scalars)
-    return ((_session(float_graph), {"a": rng.standard_normal((m, k)).astype(np.float32)}),
-            (_session(int8_graph), {"a": rng.integers(0, 256, (m, k), dtype=np.uint8)}))
+    return ((one_node_session(float_graph), {"x": x_float}),
+            (one_node_session(int8_graph), {"x": x_int8}))
 
 
 def main():
@@ -129,11 +105,10 @@ def main():
           "Conv ratio | GEMM alone ratio | float32 GFLOP/s | int8 GOP/s |")
     print("|---|---|---|---|---:|---:|---:|---:|---:|---:|")
     totals: Dict[str, float] = {"float": 0.0, "int8": 0.0, "gemm_float": 0.0, "gemm_int8": 0.0}
-    for name, module, shape in conv_shapes(model, args.size):
+    for name, module, shape, out in conv_shapes(model, args.size):
         (float_session, float_feed), (int8_session, int8_feed) = conv_sessions(module, shape, rng)
         _, cpu = interleaved({"float": lambda: float_session.run(None, float_feed),
                               "int8": lambda: int8_session.run(None, int8_feed)}, args.repeats)
-        out = float_session.run(None, float_feed)[0].shape
         m = out[0] * out[2] * out[3]
         k = module.in_channels * module.kernel_size[0] * module.kernel_size[1]
         n = module.out_channels

@@ -126,40 +126,45 @@ def profile_table(model_path: Path, left, right, folder: str, runs: int = 2, top
     return lines
 
 
-def gemm_ceiling(repeats: int) -> str:
-    """The int8 speed-up's ceiling on this CPU: onnxruntime's (MLAS) uint8 x int8 GEMM
-    (QLinearMatMul) against its float32 GEMM (MatMul), 1 thread, one 2048^3 product each."""
+def one_node_session(graph) -> onnxruntime.InferenceSession:
+    """An onnxruntime session (1 thread, CPU) of a hand-made ``onnx`` graph."""
+    from onnx import helper
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=9)
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = 1
+    return onnxruntime.InferenceSession(model.SerializeToString(), options,
+                                        providers=["CPUExecutionProvider"])
+
+
+def gemm_sessions(m: int, k: int, n: int, rng):
+    """(session, feed) of onnxruntime's (MLAS) float32 GEMM (MatMul) and of its uint8 x int8
+    GEMM (QLinearMatMul) of an (m x k) by (k x n) product, random operands."""
     from onnx import TensorProto, helper, numpy_helper
-    n = MATMUL_SIZE
-    rng = np.random.default_rng(0)
-
-    def session(nodes, inputs, initializers):
-        graph = helper.make_graph(nodes, "gemm", inputs, [helper.make_tensor_value_info(
-            "y", TensorProto.FLOAT if nodes[0].op_type == "MatMul" else TensorProto.UINT8,
-            [n, n])], initializers)
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)],
-                                  ir_version=9)
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = 1
-        return onnxruntime.InferenceSession(model.SerializeToString(), options,
-                                            providers=["CPUExecutionProvider"])
-
     scalars = [numpy_helper.from_array(np.array(value, dtype), name) for name, value, dtype in (
         ("sa", 0.02, np.float32), ("za", 128, np.uint8), ("sb", 0.01, np.float32),
         ("zb", 0, np.int8), ("sy", 0.5, np.float32), ("zy", 128, np.uint8))]
-    weight_f = rng.standard_normal((n, n)).astype(np.float32)
-    weight_q = rng.integers(-127, 128, (n, n), dtype=np.int8)
-    float_session = session([helper.make_node("MatMul", ["a", "b"], ["y"])],
-                            [helper.make_tensor_value_info("a", TensorProto.FLOAT, [n, n])],
-                            [numpy_helper.from_array(weight_f, "b")])
-    int8_session = session([helper.make_node("QLinearMatMul", ["a", "sa", "za", "b", "sb", "zb",
-                                                                "sy", "zy"], ["y"])],
-                           [helper.make_tensor_value_info("a", TensorProto.UINT8, [n, n])],
-                           [numpy_helper.from_array(weight_q, "b")] + scalars)
-    a_f = rng.standard_normal((n, n)).astype(np.float32)
-    a_q = rng.integers(0, 256, (n, n), dtype=np.uint8)
-    _, cpu = interleaved({"float32": lambda: float_session.run(None, {"a": a_f}),
-                          "int8": lambda: int8_session.run(None, {"a": a_q})}, repeats)
+    float_graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["y"])], "gemm",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, [m, k])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [m, n])],
+        [numpy_helper.from_array(rng.standard_normal((k, n)).astype(np.float32), "b")])
+    int8_graph = helper.make_graph(
+        [helper.make_node("QLinearMatMul", ["a", "sa", "za", "b", "sb", "zb", "sy", "zy"], ["y"])],
+        "qgemm", [helper.make_tensor_value_info("a", TensorProto.UINT8, [m, k])],
+        [helper.make_tensor_value_info("y", TensorProto.UINT8, [m, n])],
+        [numpy_helper.from_array(rng.integers(-127, 128, (k, n), dtype=np.int8), "b")] + scalars)
+    return ((one_node_session(float_graph), {"a": rng.standard_normal((m, k)).astype(np.float32)}),
+            (one_node_session(int8_graph), {"a": rng.integers(0, 256, (m, k), dtype=np.uint8)}))
+
+
+def gemm_ceiling(repeats: int) -> str:
+    """The int8 speed-up's ceiling on this CPU: onnxruntime's (MLAS) uint8 x int8 GEMM
+    (QLinearMatMul) against its float32 GEMM (MatMul), 1 thread, one 2048^3 product each."""
+    n = MATMUL_SIZE
+    (float_session, float_feed), (int8_session, int8_feed) = gemm_sessions(
+        n, n, n, np.random.default_rng(0))
+    _, cpu = interleaved({"float32": lambda: float_session.run(None, float_feed),
+                          "int8": lambda: int8_session.run(None, int8_feed)}, repeats)
     rate = {name: 2.0 * n ** 3 / seconds / 1e9 for name, seconds in cpu.items()}
     return (f"| int8 GEMM vs float32 GEMM in onnxruntime, {n}³, the ceiling of the int8 "
             f"speed-up | {cpu['float32'] / cpu['int8']:.2f}x ({rate['int8']:.0f} / "

@@ -178,10 +178,10 @@ LOCK_FILE = "train.lock"
 # The settings a --resume may change; every other one must be the run's, since it changes the
 # result. The schedule (--iterations, --lr-steps) is how a time-limited run is shortened:
 # --resume --iterations 4400 --lr-steps 4000 4200 (under train_zole.py's --lr-policy cosine a
-# new --iterations reshapes the rest of the decay: the run then ends at rate 0 at the new end). --val-every changes when the run validates
-# and checkpoints, never its weights (each batch and augmentation is a function of the
-# iteration, and validation draws no random numbers), so best.pt is the best of the
-# validations that ran. --threads, --device and --out say where it runs (threads and devices
+# new --iterations reshapes the rest of the decay: the run then ends at rate 0 at the new end).
+# --val-every changes when the run validates and checkpoints, never its weights (each batch
+# and augmentation is a function of the iteration, and validation draws no random numbers), so
+# best.pt is the best of the validations that ran. --threads, --device and --out say where it runs (threads and devices
 # change the order of floating-point sums, so the weights agree to rounding, ~1e-10, not bit
 # for bit), --workers who makes the batches (the same batches); --preset only picks values,
 # and those are compared one by one.
