@@ -69,7 +69,7 @@ LR_POLICIES: Tuple[str, ...] = ("fixed", "cosine")
 # How the graph term is weighed against the per-pixel L1 (zole.training.zole_train).
 GRAPH_NORMALIZATIONS: Tuple[str, ...] = ("patch", "pixel")
 # The level of the zoomed pseudo ground truth D (ZoleConfig.pseudo_level).
-PSEUDO_LEVELS: Tuple[str, ...] = ("zoomed", "unzoomed", "photometric", "sgbm")
+PSEUDO_LEVELS: Tuple[str, ...] = ("zoomed", "unzoomed", "photometric", "sgbm", "sgbm-scale")
 # How the batches mix target and synthetic pairs (zole.data.mixed.MixedStereo).
 BATCH_MIXES: Tuple[str, ...] = ("fraction", "list")
 # The phone experiment's training pairs (Sec. 5.1): N_dom = 1900 target, N_syn = 8000
@@ -123,7 +123,9 @@ class ZoleConfig:
                 "in 0.7..1.4 whose warp of the right view gives the best PSNR of the left view, "
                 "the level read from the images; sgbm: D mapped, per pair, by the line a D + b "
                 "that fits StereoSGBM's disparity of the pair in L1, level and spread from a "
-                "matcher with no learnt prior (options; docs/RESULTS.md measures them)"})
+                "matcher with no learnt prior; sgbm-scale: the same with b = 0, a scale alone, "
+                "so that SGBM's over-estimate of small disparities does not lift them "
+                "(options; docs/RESULTS.md measures them)"})
     pseudo_check: float = field(default=0.0, metadata={
         "help": "left-right check of D in pixels: D is kept at a target pixel only where the "
                 "left view's D and the right view's D (eq. 1 on the mirrored, swapped pair) "

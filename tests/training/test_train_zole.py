@@ -318,6 +318,19 @@ def test_l1_line_fits_through_outliers_and_falls_back_to_a_scale():
     assert zole_train.l1_line(np.zeros(0), np.zeros(0)) == (1.0, 0.0)
 
 
+
+def test_l1_line_through_the_origin_fits_a_scale_alone():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(1, 20, 2000)
+    y = 1.25 * x
+    y[:300] = rng.uniform(0, 40, 300)  # the same 15% wrong pixels
+    a, b = zole_train.l1_line(x, y, through_origin=True)
+    assert b == 0.0 and a == pytest.approx(1.25, abs=0.01)
+    # an offset in y is not taken up as an intercept: the scale alone moves
+    shifted_a, shifted_b = zole_train.l1_line(x, 1.25 * x + 1.0, through_origin=True)
+    assert shifted_b == 0.0 and shifted_a > 1.3
+    assert zole_train.l1_line(x, 1.25 * x + 1.0) == pytest.approx((1.25, 1.0), abs=0.01)
+
 def _two_plane_pair(height=48, width=128, near=10, far=4, seed=0):
     """Left view: the right view moved by ``far`` pixels on its left half and ``near`` on
     its right half; the true disparity map with it."""
@@ -342,6 +355,28 @@ def test_sgbm_pseudo_level_maps_d_onto_the_matchers_disparity(monkeypatch):
     blank = torch.full_like(left, 128.0)  # SGBM finds nothing on a blank pair: D as it was
     assert torch.equal(zole_train.sgbm_calibrated(blank, blank, squeezed, 16), squeezed)
 
+
+
+def test_sgbm_scale_pseudo_level_maps_d_by_a_scale_that_keeps_zero_at_zero(monkeypatch):
+    """--pseudo-level sgbm-scale: D times the factor that fits SGBM in L1, no intercept, so an
+    offset of SGBM's (its over-estimate of small disparities) does not lift D's zeros."""
+    rng = np.random.default_rng(1)
+    d = torch.from_numpy(rng.uniform(0, 12, (1, 1, 40, 60)).astype(np.float32))
+    d[..., :10] = 0.0  # a background at zero disparity
+    answers = {}
+    monkeypatch.setattr(zole_train, "baseline_predictor",
+                        lambda name, **kw: (lambda left, right: torch.from_numpy(answers["sgbm"])))
+    monkeypatch.setattr(zole_train, "predict_tensor", lambda model, l, r, zoom=1.0: d)
+    image = torch.zeros(1, 3, 40, 60)
+    answers["sgbm"] = (1.2 * d.numpy()).astype(np.float32)
+    scaled = zole_train.pseudo_ground_truth(None, image, image, 1.5, "sgbm-scale", 16)
+    assert torch.allclose(scaled, 1.2 * d, atol=1e-3)
+    answers["sgbm"] = (1.2 * d.numpy() + 0.5).astype(np.float32)  # SGBM lifted by 0.5 px
+    lifted = zole_train.pseudo_ground_truth(None, image, image, 1.5, "sgbm", 16)
+    scaled = zole_train.pseudo_ground_truth(None, image, image, 1.5, "sgbm-scale", 16)
+    assert float(lifted[..., :10].max()) == pytest.approx(0.5, abs=1e-3)  # the line lifts zeros
+    assert float(scaled[..., :10].abs().max()) == 0.0  # the scale does not
+    assert torch.allclose(scaled[..., 10:], scaled[..., 10:].new_tensor(1.2) * d[..., 10:], rtol=0.05)
 
 def test_sgbm_pseudo_level_gives_no_label_where_the_line_is_no_level_correction(monkeypatch):
     """The guard: a slope outside SGBM_SLOPES, or a line most of SGBM's pixels disagree with,
@@ -685,21 +720,24 @@ def test_cli_help_and_user_error(tmp_path):
     assert len(bad.stderr.strip().splitlines()) == 1
 
 
-def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
+@pytest.mark.parametrize("level", ["sgbm", "sgbm-scale"])
+def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_path, monkeypatch,
+                                                level):
     calls = []
     real = zole_train.sgbm_calibrated
 
-    def spy(left, right, disparity, max_disparity):
-        calls.append((tuple(disparity.shape), max_disparity))
-        return real(left, right, disparity, max_disparity)
+    def spy(left, right, disparity, max_disparity, through_origin=False):
+        calls.append((tuple(disparity.shape), max_disparity, through_origin))
+        return real(left, right, disparity, max_disparity, through_origin)
 
     monkeypatch.setattr(zole_train, "sgbm_calibrated", spy)
     out = tmp_path / "sgbm"
-    train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--pseudo-level", "sgbm",
+    train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--pseudo-level", level,
                               "--target-fraction", "0.5", "--proxy-max-disparity", "16")),
                argv=["test"], progress=False)
-    assert calls and all(max_disparity == 16 for _, max_disparity in calls)
-    assert json.loads((out / "config.json").read_text())["zole"]["pseudo_level"] == "sgbm"
+    assert calls and all(max_disparity == 16 for _, max_disparity, _ in calls)
+    assert all(origin == (level == "sgbm-scale") for _, _, origin in calls)
+    assert json.loads((out / "config.json").read_text())["zole"]["pseudo_level"] == level
     losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
               if "loss" in row]
     assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)

@@ -87,7 +87,7 @@ class ZoleRun(RunOptions):
     num_val: Optional[int] = field(default=None, metadata={"help": "validation pairs"})
     num_test: Optional[int] = field(default=None, metadata={"help": "test pairs of each split in the report after training (None: as many as --num-val)"})
     image_size: Tuple[int, int] = field(default=(768, 768), metadata={"help": "H W of the embedded data (the paper's phone images: 768 x 768)"})
-    proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm: StereoSGBM's"})
+    proxy_max_disparity: int = field(default=64, metadata={"help": "--mode tonioni: AD-Census search range in pixels; --pseudo-level sgbm, sgbm-scale: StereoSGBM's"})
     batch_seed: Optional[int] = field(default=None, metadata={"help": "seed of the draws only: the crops, the augmentation, the batch mix and order (default: --seed); the pairs stay those of --seed, so runs that differ in it differ in their draws alone"})
     out: str = field(default="runs/zole", metadata={"help": "output folder"})
     preset: str = field(default="paper", metadata={"help": "cpu: sized for a 2-core machine; demo: cpu with make demo's two changes to Algorithm 1, half its learning rate and 600 iterations (the flags below show its values); paper: the published values. Other flags override the preset's values", "choices": tuple(ZOLE_PRESETS)})
@@ -314,11 +314,13 @@ SGBM_MIN_AGREEMENT = 0.5
 SGBM_AGREEMENT_PIXELS = 3.0
 
 
-def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20) -> Tuple[float, float]:
+def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20,
+            through_origin: bool = False) -> Tuple[float, float]:
     """(a, b) that minimise sum |a x + b - y| (1-D arrays), by iteratively reweighted least
     squares (weights 1 / max(|residual|, 0.05)). Where x spreads by less than 0.5 (its standard
     deviation: a fronto-parallel surface, no slope to fit) the line goes through the origin,
-    a = median(y / x) over x > 0, b = 0; (1, 0) where there is nothing to fit."""
+    a = median(y / x) over x > 0, b = 0; (1, 0) where there is nothing to fit.
+    ``through_origin``: b = 0 always, a alone minimises sum |a x - y| (the same reweighting)."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
     if x.size == 0:
         return 1.0, 0.0
@@ -330,6 +332,11 @@ def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20) -> Tuple[float, 
         w = 1.0 / np.maximum(np.abs(a * x + b - y), 0.05)
         sw, sx, sy = w.sum(), (w * x).sum(), (w * y).sum()
         sxx, sxy = (w * x * x).sum(), (w * x * y).sum()
+        if through_origin:
+            if not sxx > 0:
+                break
+            a = sxy / sxx
+            continue
         det = sw * sxx - sx * sx
         if not det > 0:
             break
@@ -338,7 +345,7 @@ def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20) -> Tuple[float, 
 
 
 def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor,
-                    max_disparity: int) -> torch.Tensor:
+                    max_disparity: int, through_origin: bool = False) -> torch.Tensor:
     """``disparity`` (D, B x 1 x H x W, the left view's, positive) mapped per pair by the line
     a D + b that fits StereoSGBM's disparity of the same pair best in L1 (``l1_line``) on the
     pixels where SGBM has one (``baseline_predictor("sgbm")`` with ``max_disparity``, invalid
@@ -347,7 +354,14 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
     the slope a lies outside ``SGBM_SLOPES`` or fewer than ``SGBM_MIN_AGREEMENT`` of SGBM's
     pixels lie within ``SGBM_AGREEMENT_PIXELS`` of the line. The classical matcher has no
     learnt prior, so it gives each pair's disparity level and spread; D gives the dense
-    structure. No ground truth."""
+    structure. No ground truth.
+
+    ``through_origin`` (``--pseudo-level sgbm-scale``): the line is a D, a scale alone, which
+    leaves a zero disparity at zero. StereoSGBM's errors are one-sided on small disparities (it
+    fattens the nearer surface over the background beside it, and reads no disparity below
+    0): on make demo's phone training crops its mean error is +0.8 px below 4 px of truth
+    (median +0.05), and the fitted intercept lifted D's small disparities by +0.45 px on
+    average where eq. (1) gave -0.16 (docs/RESULTS.md, "The small disparities' over-estimate")."""
     sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
     mapped = []
     for d, matched in zip(disparity, sgbm(left, right)[:, 0].numpy()):
@@ -356,7 +370,7 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
             mapped.append(d)
             continue
         x, y = d[0].detach().cpu().numpy()[has], matched[has]
-        a, b = l1_line(x, y)
+        a, b = l1_line(x, y, through_origin=through_origin)
         agreement = float((np.abs(a * x + b - y) <= SGBM_AGREEMENT_PIXELS).mean())
         if SGBM_SLOPES[0] <= a <= SGBM_SLOPES[1] and agreement >= SGBM_MIN_AGREEMENT:
             mapped.append(d * a + b)
@@ -397,8 +411,9 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     fine = predict_tensor(model, left, right, zoom=zoom)
     if level == "photometric":
         return fine * photometric_level(left, right, fine)
-    if level == "sgbm":
-        return sgbm_calibrated(left, right, fine, max_disparity)
+    if level in ("sgbm", "sgbm-scale"):
+        return sgbm_calibrated(left, right, fine, max_disparity,
+                               through_origin=level == "sgbm-scale")
     if level == "zoomed" or zoom == 1:
         return fine
     plain = predict_tensor(model, left, right).mean(dim=(1, 2, 3), keepdim=True)
@@ -460,7 +475,7 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
             # --pseudo-level sgbm leaves the pairs that SGBM contradicts without a label (all
             # NaN); with every other level a NaN in D is a divergence
             labelled = torch.ones(fine.shape[0], dtype=torch.bool, device=fine.device)
-            if cfg.pseudo_level == "sgbm":
+            if cfg.pseudo_level in ("sgbm", "sgbm-scale"):
                 labelled = ~torch.isnan(fine).flatten(1).all(dim=1)
             if not all_finite([fine[labelled]]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
