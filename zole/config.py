@@ -66,6 +66,10 @@ ZOLE_MODES: Tuple[str, ...] = ("zole", "zole-s", "dispnetc-80", "tonioni")
 # fixed: the paper's constant rate; cosine: lr x (1 + cos(pi t / T)) / 2 over the run's T
 # iterations (Loshchilov & Hutter's SGDR schedule without restarts; not in the paper)
 LR_POLICIES: Tuple[str, ...] = ("fixed", "cosine")
+# The synthetic pairs' L1 in Algorithm 1: final: on the full-resolution S alone (the paper);
+# multiscale: plus pretraining's coarse terms, predict_flow6 .. predict_flow2 at
+# DISPNET_LOSS_WEIGHTS (not in the paper).
+SYNTHETIC_LOSSES: Tuple[str, ...] = ("final", "multiscale")
 # How the graph term is weighed against the per-pixel L1 (zole.training.zole_train).
 GRAPH_NORMALIZATIONS: Tuple[str, ...] = ("patch", "pixel")
 # The level of the zoomed pseudo ground truth D (ZoleConfig.pseudo_level).
@@ -156,6 +160,13 @@ class ZoleConfig:
                 "drawn (1: as they are, the paper; 1.333 = --test-scale shows the network the "
                 "synthetic disparities at the scale at which the source test split feeds it; "
                 "not in the paper, measured in docs/RESULTS.md)"})
+    synthetic_loss: str = field(default="final", metadata={
+        "choices": SYNTHETIC_LOSSES,
+        "help": "final: the synthetic pairs' L1 on the full-resolution S alone, as the target "
+                "pairs' (the paper); multiscale: plus pretraining's coarse terms on them, "
+                "predict_flow6 .. predict_flow2 against the downsampled truth at 0.2 each, so "
+                "that the coarse heads keep the supervision they were trained with (not in the "
+                "paper, docs/RESULTS.md)"})
     graph: GraphConfig = field(default_factory=GraphConfig)
     solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))
     lr_policy: str = field(default="fixed", metadata={

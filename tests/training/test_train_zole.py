@@ -168,7 +168,7 @@ def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_p
 def test_an_unknown_pseudo_level_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
     run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))  # argparse's choices guard the CLI
     run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, pseudo_level="median"))
-    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, sgbm, got 'median'"):
+    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, sgbm, sgbm-scale, got 'median'"):
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "out").exists()
 
@@ -180,6 +180,39 @@ def test_an_unknown_lr_policy_is_refused_through_the_api(tiny_checkpoint, tiny_a
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "out").exists()
 
+
+def test_an_unknown_synthetic_loss_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))
+    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, synthetic_loss="coarse"))
+    with pytest.raises(UserError, match="^--synthetic-loss must be one of final, multiscale, got 'coarse'"):
+        train_zole(run, argv=["test"], progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+def test_coarse_synthetic_loss_is_pretrainings_coarse_terms_on_the_synthetic_pairs():
+    from zole.training.losses import multiscale_l1_loss
+    generator = torch.Generator().manual_seed(0)
+    size = 64
+    predictions = [-4 * torch.rand(3, 1, size >> k, size >> k, generator=generator)
+                   for k in range(6, 0, -1)]  # predict_flow6 .. predict_flow1, negative
+    truth = 4 * torch.rand(3, 1, size, size, generator=generator)
+    truth[0, 0, :5] = float("nan")
+    synthetic = torch.tensor([True, False, True])
+    term, count = zole_train.coarse_synthetic_loss(predictions, truth, synthetic, 1.2)
+    _, terms = multiscale_l1_loss([p[synthetic] for p in predictions], truth[synthetic])
+    assert float(term) == pytest.approx(1.2 * 0.2 * sum(terms[:-1]), rel=1e-5)
+    assert count == float(torch.isfinite(truth[synthetic]).sum())
+    assert zole_train.coarse_synthetic_loss(predictions, truth, torch.zeros(3, dtype=torch.bool), 1.2) is None
+
+
+def test_synthetic_loss_multiscale_runs_through_the_cli_and_logs_its_term(tiny_checkpoint, tiny_args, tmp_path):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2", "--mode", "dispnetc-80",
+                         "--synthetic-loss", "multiscale"))
+    train_zole(run, argv=["test"], progress=False)
+    rows = [json.loads(line) for line in open(tmp_path / "log.jsonl")]
+    assert len(rows) == 2 and all(row["coarse"] > 0 and math.isfinite(row["loss"]) for row in rows)
+    assert all(row["loss"] == pytest.approx(row["l1"] + row["coarse"], rel=1e-5) for row in rows)
+    assert json.loads((tmp_path / "config.json").read_text())["zole"]["synthetic_loss"] == "multiscale"
 
 def test_a_zoom_below_one_warns(tiny_args, tmp_path, capsys):
     run = _run(tiny_args(str(tmp_path / "absent.pt"), tmp_path / "out", "--zoom", "0.5"))

@@ -47,12 +47,13 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from layers import graph_laplacian_loss, weighted_l1_loss
+from layers import downsample, graph_laplacian_loss, neg_relu, weighted_l1_loss
 from zole.baselines.ad_census import left_right_consistency
 from zole.baselines.predictor import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
 from zole.cli import UserError, add_preset_arguments, dataclass_from_arguments, with_leaves
-from zole.config import BATCH_MIXES, GRAPH_NORMALIZATIONS, LR_POLICIES, PSEUDO_LEVELS, ZOLE_MODES, ZoleConfig
+from zole.config import (BATCH_MIXES, DISPNET_LOSS_WEIGHTS, GRAPH_NORMALIZATIONS, LR_POLICIES,
+                         PSEUDO_LEVELS, SYNTHETIC_LOSSES, ZOLE_MODES, ZoleConfig)
 from zole.data import InMemoryCache, MixedStereo, RandomCrop, Rescale, SyntheticAugment
 from zole.data.mixed import fraction_block
 from zole.data.factory import KINDS, make_dataset
@@ -147,6 +148,8 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--lr must be > 0, got {cfg.solver.lr}")
     if cfg.pseudo_level not in PSEUDO_LEVELS:
         raise UserError(f"--pseudo-level must be one of {', '.join(PSEUDO_LEVELS)}, got {cfg.pseudo_level!r}")
+    if cfg.synthetic_loss not in SYNTHETIC_LOSSES:
+        raise UserError(f"--synthetic-loss must be one of {', '.join(SYNTHETIC_LOSSES)}, got {cfg.synthetic_loss!r}")
     if cfg.lr_policy not in LR_POLICIES:
         raise UserError(f"--lr-policy must be one of {', '.join(LR_POLICIES)}, got {cfg.lr_policy!r}")
     if cfg.batch_mix not in BATCH_MIXES:
@@ -502,6 +505,12 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         valid = float(torch.isfinite(target).sum())
         loss = l1 * _share(dist_info, valid)
         out = {"l1": l1.detach()}
+        if cfg.synthetic_loss == "multiscale":
+            coarse = coarse_synthetic_loss(predictions, target, ~is_target, cfg.synthetic_weight)
+            if coarse is not None:
+                term, count = coarse
+                out["coarse"] = term.detach()
+                loss = loss + term * _share(dist_info, count)
         n_target = int(is_target.sum())
         if cfg.mode == "zole":
             n_graph = int(labelled.sum()) if n_target else 0
@@ -529,6 +538,23 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         return out
 
     return step
+
+
+def coarse_synthetic_loss(predictions, target: torch.Tensor, is_synthetic: torch.Tensor,
+                          weight: float):
+    """``--synthetic-loss multiscale``'s extra term: pretraining's coarse L1 terms
+    (``DISPNET_LOSS_WEIGHTS`` on predict_flow6 .. predict_flow2, each against the truth
+    brought to its size by Downsample) on the batch's synthetic pairs, times ``weight`` (the
+    synthetic pairs' 1.2). (term, valid synthetic truth pixels at full size) or None where
+    the batch holds no synthetic pair."""
+    if not bool(is_synthetic.any()):
+        return None
+    truth = target[is_synthetic]
+    term = sum(scale_weight * weighted_l1_loss(neg_relu(prediction[is_synthetic]),
+                                               -downsample(truth, prediction.shape[-2],
+                                                           prediction.shape[-1]))
+               for prediction, scale_weight in zip(predictions[:-1], DISPNET_LOSS_WEIGHTS[:-1]))
+    return term * weight, float(torch.isfinite(truth).sum())
 
 
 def zole_learning_rate(cfg: ZoleConfig):
@@ -576,7 +602,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                     metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close)
 
 
-__all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "cpu_preset", "num_test_pairs", "presets",
+__all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
            "left_right_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
            "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
