@@ -165,26 +165,17 @@ def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_p
     assert not out.exists()
 
 
-def test_an_unknown_pseudo_level_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
+@pytest.mark.parametrize("field, value, message", [
+    ("pseudo_level", "median",
+     "--pseudo-level must be one of zoomed, unzoomed, photometric, sgbm, sgbm-scale, got 'median'"),
+    ("lr_policy", "step", "--lr-policy must be one of fixed, cosine, got 'step'"),
+    ("synthetic_loss", "coarse", "--synthetic-loss must be one of final, multiscale, got 'coarse'"),
+])
+def test_an_unknown_choice_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path, field,
+                                                     value, message):
     run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))  # argparse's choices guard the CLI
-    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, pseudo_level="median"))
-    with pytest.raises(UserError, match="^--pseudo-level must be one of zoomed, unzoomed, photometric, sgbm, sgbm-scale, got 'median'"):
-        train_zole(run, argv=["test"], progress=False)
-    assert not (tmp_path / "out").exists()
-
-
-def test_an_unknown_lr_policy_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
-    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))
-    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, lr_policy="step"))
-    with pytest.raises(UserError, match="^--lr-policy must be one of fixed, cosine, got 'step'"):
-        train_zole(run, argv=["test"], progress=False)
-    assert not (tmp_path / "out").exists()
-
-
-def test_an_unknown_synthetic_loss_is_refused_through_the_api(tiny_checkpoint, tiny_args, tmp_path):
-    run = _run(tiny_args(tiny_checkpoint, tmp_path / "out"))
-    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, synthetic_loss="coarse"))
-    with pytest.raises(UserError, match="^--synthetic-loss must be one of final, multiscale, got 'coarse'"):
+    run = dataclasses.replace(run, zole=dataclasses.replace(run.zole, **{field: value}))
+    with pytest.raises(UserError, match="^" + re.escape(message)):
         train_zole(run, argv=["test"], progress=False)
     assert not (tmp_path / "out").exists()
 
