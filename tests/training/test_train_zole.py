@@ -205,6 +205,7 @@ def test_synthetic_loss_multiscale_runs_through_the_cli_and_logs_its_term(tiny_c
     assert all(row["loss"] == pytest.approx(row["l1"] + row["coarse"], rel=1e-5) for row in rows)
     assert json.loads((tmp_path / "config.json").read_text())["zole"]["synthetic_loss"] == "multiscale"
 
+
 def test_a_zoom_below_one_warns(tiny_args, tmp_path, capsys):
     run = _run(tiny_args(str(tmp_path / "absent.pt"), tmp_path / "out", "--zoom", "0.5"))
     with pytest.raises(FileNotFoundError):  # warned first, then stopped by the checkpoint
@@ -342,7 +343,6 @@ def test_l1_line_fits_through_outliers_and_falls_back_to_a_scale():
     assert zole_train.l1_line(np.zeros(0), np.zeros(0)) == (1.0, 0.0)
 
 
-
 def test_l1_line_through_the_origin_fits_a_scale_alone():
     rng = np.random.default_rng(0)
     x = rng.uniform(1, 20, 2000)
@@ -354,6 +354,7 @@ def test_l1_line_through_the_origin_fits_a_scale_alone():
     shifted_a, shifted_b = zole_train.l1_line(x, 1.25 * x + 1.0, through_origin=True)
     assert shifted_b == 0.0 and shifted_a > 1.3
     assert zole_train.l1_line(x, 1.25 * x + 1.0) == pytest.approx((1.25, 1.0), abs=0.01)
+
 
 def _two_plane_pair(height=48, width=128, near=10, far=4, seed=0):
     """Left view: the right view moved by ``far`` pixels on its left half and ``near`` on
@@ -380,7 +381,6 @@ def test_sgbm_pseudo_level_maps_d_onto_the_matchers_disparity(monkeypatch):
     assert torch.equal(zole_train.sgbm_calibrated(blank, blank, squeezed, 16), squeezed)
 
 
-
 def test_sgbm_scale_pseudo_level_maps_d_by_a_scale_that_keeps_zero_at_zero(monkeypatch):
     """--pseudo-level sgbm-scale: D times the factor that fits SGBM in L1, no intercept, so an
     offset of SGBM's (its over-estimate of small disparities) does not lift D's zeros."""
@@ -401,6 +401,7 @@ def test_sgbm_scale_pseudo_level_maps_d_by_a_scale_that_keeps_zero_at_zero(monke
     assert float(lifted[..., :10].max()) == pytest.approx(0.5, abs=1e-3)  # the line lifts zeros
     assert float(scaled[..., :10].abs().max()) == 0.0  # the scale does not
     assert torch.allclose(scaled[..., 10:], scaled[..., 10:].new_tensor(1.2) * d[..., 10:], rtol=0.05)
+
 
 def test_sgbm_pseudo_level_gives_no_label_where_the_line_is_no_level_correction(monkeypatch):
     """The guard: a slope outside SGBM_SLOPES, or a line most of SGBM's pixels disagree with,

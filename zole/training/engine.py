@@ -181,8 +181,8 @@ LOCK_FILE = "train.lock"
 # new --iterations reshapes the rest of the decay: the run then ends at rate 0 at the new end).
 # --val-every changes when the run validates and checkpoints, never its weights (each batch
 # and augmentation is a function of the iteration, and validation draws no random numbers), so
-# best.pt is the best of the validations that ran. --threads, --device and --out say where it runs (threads and devices
-# change the order of floating-point sums, so the weights agree to rounding, ~1e-10, not bit
+# best.pt is the best of the validations that ran. --threads, --device and --out say where it
+# runs (threads and devices change the order of floating-point sums, so the weights agree to rounding, ~1e-10, not bit
 # for bit), --workers who makes the batches (the same batches); --preset only picks values,
 # and those are compared one by one.
 RESUMABLE = ("iterations", "lr_steps", "val_every", "threads", "workers", "device", "out",

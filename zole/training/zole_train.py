@@ -26,7 +26,8 @@ against the data term than in the paper's eq. (4), where both are sums over the 
 it by m and keeps eq. (4)'s balance.
 
 S is the full-resolution output: predict_flow1 (half the input size) clamped by NegReLU, resized bilinearly to the
-crop size and negated (``losses.full_resolution``); no multi-scale term remains. Validation
+crop size and negated (``losses.full_resolution``); no multi-scale term remains (unless
+``--synthetic-loss multiscale`` adds pretraining's coarse terms on the synthetic pairs). Validation
 every 500 iterations by the PSNR of the left image synthesised from the right image and the
 predicted disparity, keeping the best model; the validation pairs are fed to the network at
 --test-scale (4/3) times their size, as the paper feeds its 768 x 768 pairs at 1024 x 1024.
@@ -47,7 +48,7 @@ from typing import Dict, Optional, Tuple
 import numpy as np
 import torch
 
-from layers import downsample, graph_laplacian_loss, neg_relu, weighted_l1_loss
+from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.baselines.ad_census import left_right_consistency
 from zole.baselines.predictor import baseline_predictor
 from zole.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint
@@ -65,7 +66,7 @@ from zole.evaluation import evaluate, model_predictor
 
 from .engine import all_finite, build_optimizer, cosine_learning_rate, finite_predictions
 from .launch import RunOptions, RunParts, launch
-from .losses import full_resolution
+from .losses import full_resolution, multiscale_l1_loss
 from .presets import DEFAULT_PRESET, ZOLE_PRESETS
 from .proxy import ProxyDisparity
 from .stream import BatchStream
@@ -315,6 +316,8 @@ SGBM_MIN_COVERAGE = 0.05
 SGBM_SLOPES = (0.5, 2.0)
 SGBM_MIN_AGREEMENT = 0.5
 SGBM_AGREEMENT_PIXELS = 3.0
+# The pseudo levels that map D onto StereoSGBM (sgbm_calibrated): the line, the scale alone.
+SGBM_LEVELS = ("sgbm", "sgbm-scale")
 
 
 def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20,
@@ -333,13 +336,13 @@ def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20,
     a, b = 1.0, 0.0
     for _ in range(iterations):
         w = 1.0 / np.maximum(np.abs(a * x + b - y), 0.05)
-        sw, sx, sy = w.sum(), (w * x).sum(), (w * y).sum()
         sxx, sxy = (w * x * x).sum(), (w * x * y).sum()
         if through_origin:
             if not sxx > 0:
                 break
             a = sxy / sxx
             continue
+        sw, sx, sy = w.sum(), (w * x).sum(), (w * y).sum()
         det = sw * sxx - sx * sx
         if not det > 0:
             break
@@ -407,14 +410,14 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     level error (median) of D at r = 1.5 falls from 0.051 to 0.012 and its 3-px error from
     4.0% to 2.7%, where the photometric level only halves the former (docs/RESULTS.md,
     "D's level from StereoSGBM"). A pair whose line is no level correction comes back all NaN
-    (``sgbm_calibrated``): no label.
+    (``sgbm_calibrated``): no label. "sgbm-scale": the same with the line through the origin.
     """
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
     fine = predict_tensor(model, left, right, zoom=zoom)
     if level == "photometric":
         return fine * photometric_level(left, right, fine)
-    if level in ("sgbm", "sgbm-scale"):
+    if level in SGBM_LEVELS:
         return sgbm_calibrated(left, right, fine, max_disparity,
                                through_origin=level == "sgbm-scale")
     if level == "zoomed" or zoom == 1:
@@ -475,10 +478,10 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
             fine = pseudo_ground_truth(d_weights, left[is_target], right[is_target],
                                        cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity)
-            # --pseudo-level sgbm leaves the pairs that SGBM contradicts without a label (all
-            # NaN); with every other level a NaN in D is a divergence
+            # the SGBM levels leave the pairs that SGBM contradicts without a label (all NaN);
+            # with every other level a NaN in D is a divergence
             labelled = torch.ones(fine.shape[0], dtype=torch.bool, device=fine.device)
-            if cfg.pseudo_level in ("sgbm", "sgbm-scale"):
+            if cfg.pseudo_level in SGBM_LEVELS:
                 labelled = ~torch.isnan(fine).flatten(1).all(dim=1)
             if not all_finite([fine[labelled]]):
                 diverged = "the zoomed pseudo ground truth D (eq. 1)"
@@ -550,10 +553,8 @@ def coarse_synthetic_loss(predictions, target: torch.Tensor, is_synthetic: torch
     if not bool(is_synthetic.any()):
         return None
     truth = target[is_synthetic]
-    term = sum(scale_weight * weighted_l1_loss(neg_relu(prediction[is_synthetic]),
-                                               -downsample(truth, prediction.shape[-2],
-                                                           prediction.shape[-1]))
-               for prediction, scale_weight in zip(predictions[:-1], DISPNET_LOSS_WEIGHTS[:-1]))
+    term, _ = multiscale_l1_loss([prediction[is_synthetic] for prediction in predictions[:-1]],
+                                 truth, DISPNET_LOSS_WEIGHTS[:-1])
     return term * weight, float(torch.isfinite(truth).sum())
 
 
