@@ -20,8 +20,9 @@ $(STAMP): requirements.txt setup.py zole/commands.py
 # learning rate and 600 iterations (zole/training/presets.py, README "make demo"): each target
 # crop's D mapped to StereoSGBM's level and spread, the target and synthetic pairs resized to
 # the scale at which validation and testing feed the network (320 -> 427), lr 2.5e-5, and
-# validation on 96 pairs every 120 iterations. `make demo DEMO_PRESET=cpu` runs Algorithm 1 as
-# published (360 iterations).
+# validation on 96 pairs every 120 iterations; the model it exports, runs/zole/adapted.pt, is
+# best.pt blended with the start (0.3 x the start's weights + 0.7 x best.pt's). `make demo
+# DEMO_PRESET=cpu` runs Algorithm 1 as published (360 iterations; its adapted.pt is best.pt).
 DEMO_PRESET ?= demo
 
 test: $(STAMP)
@@ -29,7 +30,7 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) tools/train_zole.py --overwrite --preset $(DEMO_PRESET)
-	$(PY) tools/export_onnx.py --checkpoint runs/zole/best.pt --output runs/zole/zole.onnx
+	$(PY) tools/export_onnx.py --checkpoint runs/zole/adapted.pt --output runs/zole/zole.onnx
 	$(PY) tools/make_pairs.py --dataset phone --split test --count 2 --output runs/phone_pairs
 	$(PY) tools/infer_onnx.py --model runs/zole/zole.onnx --left-dir runs/phone_pairs/left \
 		--right-dir runs/phone_pairs/right --output-dir runs/zole/onnx_disparity \

@@ -167,6 +167,11 @@ class ZoleConfig:
                 "predict_flow6 .. predict_flow2 against the downsampled truth at 0.2 each, so "
                 "that the coarse heads keep the supervision they were trained with (not in the "
                 "paper, docs/RESULTS.md)"})
+    blend: float = field(default=1.0, metadata={
+        "help": "share of the adapted weights in OUT/adapted.pt, the model a run hands on: "
+                "adapted.pt = (1 - B) x the start model's weights + B x best.pt's (a "
+                "weight-space blend, WiSE-FT: Wortsman et al., CVPR 2022); 1: best.pt's weights "
+                "(the paper); 0 < B <= 1 (not in the paper, docs/RESULTS.md)"})
     graph: GraphConfig = field(default_factory=GraphConfig)
     solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))
     lr_policy: str = field(default="fixed", metadata={

@@ -72,6 +72,17 @@ def test_report_says_when_best_is_the_start():
     assert row_labels("zole-s")["best"] == "ZOLE-S best.pt"
 
 
+def test_report_judges_the_adapted_row_where_there_is_one():
+    target, source = _fake_results()
+    target[1]["ZOLE adapted.pt"] = {"pairs": 24, "psnr": 21.0, "ssim": 0.84, "epe": 1.6, "3px": 0.16}
+    source[1]["ZOLE adapted.pt"] = {"pairs": 24, "epe": 1.01, "3px": 0.103}
+    text, summary = adaptation_report(target, source, "zole", best_iteration=120, iterations=360)
+    assert summary["source_within_tolerance"] == {"best": True, "last": False, "adapted": True}
+    assert "- source domain, ZOLE adapted.pt: 3-px error +3.0% vs the start (within" in text
+    assert "ZOLE adapted.pt gains +1.00 dB of them" in text  # the model handed on
+    assert row_labels("zole")["adapted"] == "ZOLE adapted.pt"
+
+
 def test_train_and_report_writes_the_table_of_this_run(tiny_checkpoint, tiny_args, tmp_path, monkeypatch):
     parser = argparse.ArgumentParser()
     add_dataclass_arguments(parser, ZoleRun)
@@ -100,6 +111,21 @@ def test_train_and_report_writes_the_table_of_this_run(tiny_checkpoint, tiny_arg
     assert target[TRUTH]["psnr"] > 0 and "3px" not in target[TRUTH]
     assert "networks fed at 171x128" in text  # 4/3 x 128x96
     assert (tmp_path / "comparison.png").is_file()
+
+
+def test_a_blended_run_reports_its_adapted_pt(tiny_checkpoint, tiny_args, tmp_path):
+    parser = argparse.ArgumentParser()
+    add_dataclass_arguments(parser, ZoleRun)
+    run = resolve_run(parser.parse_args(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2",
+                                                  "--blend", "0.5")))
+    assert train_and_report(run, ["test"]) == 0
+    summary = json.loads((tmp_path / "results.json").read_text())
+    labels = row_labels("zole")
+    assert list(summary["target"]["rows"]) == [labels["start"], labels["best"], labels["last"],
+                                               labels["adapted"], SGBM, TRUTH]
+    assert list(summary["source"]["rows"]) == [labels["start"], labels["best"], labels["last"],
+                                               labels["adapted"]]
+    assert set(summary["source_within_tolerance"]) == {"best", "last", "adapted"}
 
 
 def test_ground_truth_photometric_scores_the_true_disparity():

@@ -74,6 +74,7 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
     assert demo.zole.solver.lr == 2.5e-5 and cpu_preset(ZoleRun()).zole.solver.lr == 5e-5
     assert (demo.num_val, demo.num_test, zole_train.num_test_pairs(demo)) == (96, 48, 48)
     assert (demo.zole.synthetic_scale, demo.zole.val_every) == (4 / 3, 120)
+    assert demo.zole.blend == 0.7 and cpu_preset(ZoleRun()).zole.blend == 1  # the paper: best.pt
     assert zole_train.num_test_pairs(dataclasses.replace(demo, num_test=None)) == 96  # --num-val's
     paper = _run(["--preset", "paper", "--seed", "1"])
     assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)
@@ -157,6 +158,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--target-scale", "0.5"], "--crop 64 64 is larger than the target pairs at --target-scale 0.5 (48 x 64)"),
     (["--synthetic-scale", "-1"], "--synthetic-scale must be > 0, got -1.0"),
     (["--synthetic-scale", "0.5"], "--crop 64 64 is larger than the synthetic pairs at --synthetic-scale 0.5 (48 x 64)"),
+    (["--blend", "0"], "--blend must be in (0, 1] (1: best.pt's weights), got 0.0"),
+    (["--blend", "1.5"], "--blend must be in (0, 1] (1: best.pt's weights), got 1.5"),
 ])
 def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
     out = tmp_path / "out"
@@ -204,6 +207,34 @@ def test_synthetic_loss_multiscale_runs_through_the_cli_and_logs_its_term(tiny_c
     assert len(rows) == 2 and all(row["coarse"] > 0 and math.isfinite(row["loss"]) for row in rows)
     assert all(row["loss"] == pytest.approx(row["l1"] + row["coarse"], rel=1e-5) for row in rows)
     assert json.loads((tmp_path / "config.json").read_text())["zole"]["synthetic_loss"] == "multiscale"
+
+
+def test_blended_weights_lie_between_the_start_and_the_adapted_weights():
+    start = {"w": torch.zeros(3), "b": torch.full((2,), 4.0), "count": torch.tensor(5)}
+    adapted = {"w": torch.ones(3), "b": torch.full((2,), 2.0), "count": torch.tensor(9)}
+    mixed = zole_train.blended_weights(start, adapted, 0.7)
+    assert torch.allclose(mixed["w"], torch.full((3,), 0.7)) and torch.allclose(mixed["b"], torch.full((2,), 2.6))
+    assert int(mixed["count"]) == 9  # not floating point: the adapted network's
+    assert all(torch.equal(zole_train.blended_weights(start, adapted, 1.0)[k], adapted[k]) for k in adapted)
+    with pytest.raises(ValueError, match="not the same network"):
+        zole_train.blended_weights({"w": torch.zeros(3)}, adapted, 0.5)
+
+
+@pytest.mark.parametrize("share", [1.0, 0.25])
+def test_a_run_hands_on_best_pt_blended_with_the_start(tiny_checkpoint, tiny_args, tmp_path, share):
+    run = _run(tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2", "--val-every", "1",
+                         "--blend", str(share)))
+    train_zole(run, argv=["test"], progress=False)
+    start = load_checkpoint(tiny_checkpoint).state_dict()
+    best = load_checkpoint(str(tmp_path / "best.pt")).state_dict()
+    adapted = load_checkpoint(str(tmp_path / zole_train.ADAPTED)).state_dict()
+    moved = [k for k in best if best[k].is_floating_point() and not torch.equal(best[k], start[k])]
+    assert moved  # best.pt is not the start, so the blend is seen
+    for key in moved:
+        assert torch.allclose(adapted[key], (1 - share) * start[key] + share * best[key], atol=1e-6)
+    metadata = read_checkpoint(str(tmp_path / zole_train.ADAPTED))["metadata"]
+    assert (metadata["blend"], metadata["blended_from"]) == (share, "best.pt")
+    assert metadata["recipe"]["zole"]["blend"] == share
 
 
 def test_a_zoom_below_one_warns(tiny_args, tmp_path, capsys):

@@ -10,8 +10,9 @@
 2. Table 1: every model, plus OpenCV's StereoSGBM and AD-Census, on the target (phone) test
    split (PSNR and SSIM of the synthesised left image as in the paper, and EPE / 3-px error
    from the hidden ground truth, which the paper did not have) and the synthetic-80 test split
-   (EPE, 3-px error). The adapted models enter with ``best.pt`` (the paper keeps the best model
-   by validation PSNR) and, in a second table, with ``last.pt``;
+   (EPE, 3-px error). The adapted models enter with ``adapted.pt``: ``best.pt`` (the paper
+   keeps the best model by validation PSNR), blended with the start where the row's
+   ``--blend`` is below 1 (the demo's row), and, in a second table, with ``last.pt``;
 3. Table 3: the pretrained model's 3-px error on the target test split at several input
    resolutions, and Fig. 3, its disparity of one pair at r = 1, 1.5, 2;
 4. ``results.md`` with the tables, the paper's claims checked against the numbers, the
@@ -58,7 +59,8 @@ from zole.experiments.scale_diversity import (format_resolution, jsonable_metric
                                   save_zoom_strip, scale_diversity, scales_of)
 from zole.experiments.zole_report import TRUTH, ground_truth_photometric
 from zole.training.presets import DEMO_CHANGES, DEMO_ITERATIONS
-from zole.training.zole_train import ZoleRun, cpu_preset, num_test_pairs, train_zole
+from zole.training.zole_train import (ADAPTED, ZoleRun, cpu_preset, num_test_pairs, train_zole,
+                                      write_adapted)
 
 # Table 1's adapted models, in the paper's order, and their display names.
 ADAPTATIONS = {"dispnetc-80": "DispNetC-80", "zole-s": "ZOLE-S", "zole": "ZOLE",
@@ -209,6 +211,7 @@ def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
                             f"another --out")
         state = contents["training_state"]
         if int(state["iteration"]) >= run.zole.iterations:
+            write_adapted(run)  # a finished run's model to hand on, also one older than adapted.pt
             return list(state["history"])
         run = dataclasses.replace(run, resume=True)
     else:
@@ -347,7 +350,7 @@ def reproduce(config: ReproduceConfig, argv: Optional[Sequence[str]] = None) -> 
     finals = {}
     for mode in config.modes:
         folder = os.path.join(config.out, "runs", mode)
-        nets[ADAPTATIONS[mode]] = load_checkpoint(os.path.join(folder, "best.pt"), map_location=device)
+        nets[ADAPTATIONS[mode]] = load_checkpoint(os.path.join(folder, ADAPTED), map_location=device)
         finals[ADAPTATIONS[mode]] = load_checkpoint(os.path.join(folder, "last.pt"), map_location=device)
     predictors = {name: model_predictor(net, resolution=chosen.test_resolution) for name, net in nets.items()}
     final_predictors = {mode: model_predictor(finals[ADAPTATIONS[mode]], resolution=chosen.test_resolution)
@@ -446,7 +449,8 @@ def _markdown(config, chosen, best, last, table3, table3_synthetic, histories, t
         f"synthetic training pairs; seed {base.seed}. Networks are tested at {fed}. The classical "
         f"matchers search {chosen.max_disparity} pixels.\n",
         "## Table 1: target and synthetic test splits\n",
-        f"Adapted models with `best.pt` (best validation PSNR, as in the paper). Target test: "
+        f"Adapted models with `adapted.pt`: `best.pt` (best validation PSNR, as in the paper), "
+        f"blended with the start where the row's --blend is below 1. Target test: "
         f"{n_target} phone pairs; EPE and 3-px error use the hidden ground truth, which the paper "
         f"did not have."
         + (" The last row is the left view synthesised with the true disparity: the PSNR a model "

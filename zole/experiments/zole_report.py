@@ -3,10 +3,11 @@
 ``train_and_report`` trains, then evaluates on the test splits, every number from this run:
 
 - target test split (``--val``'s test pairs): the shipped (or ``--checkpoint``) model the run
-  started from, ``best.pt`` (the best validation PSNR; it may be the start itself), ``last.pt``
-  and OpenCV's StereoSGBM, with PSNR / SSIM of the synthesised left image (the paper's
-  criterion) and EPE / 3-px error from the hidden ground truth (evaluation only), plus each
-  row's 3-px error change relative to the start and its PSNR change in dB, and the PSNR / SSIM
+  started from, ``best.pt`` (the best validation PSNR; it may be the start itself), ``last.pt``,
+  ``adapted.pt`` where ``--blend`` < 1 (best.pt blended with the start) and OpenCV's
+  StereoSGBM, with PSNR / SSIM of the synthesised left image (the paper's criterion) and
+  EPE / 3-px error from the hidden ground truth (evaluation only), plus each row's 3-px error
+  change relative to the start and its PSNR change in dB, and the PSNR / SSIM
   that the true disparity itself gets (``ground_truth_photometric``): the phone pairs' two
   cameras differ in exposure, colour, noise and focus, so even the truth synthesises the left
   view imperfectly, and a matcher that fits the pixel values (StereoSGBM) can score above it;
@@ -34,7 +35,7 @@ from zole.evaluation import evaluate, model_predictor
 from zole.metrics import photometric_metrics
 from zole.report import markdown_table, plot_validation_curve, save_comparison_strip, write_json
 
-from zole.training.zole_train import ZoleRun, num_test_pairs, train_zole
+from zole.training.zole_train import ADAPTED, ZoleRun, num_test_pairs, train_zole
 
 MODE_NAMES = {"zole": "ZOLE", "zole-s": "ZOLE-S", "dispnetc-80": "DispNetC-80", "tonioni": "Tonioni-style"}
 START = "shipped model (start)"
@@ -47,10 +48,11 @@ SOURCE_COLUMNS = ("epe", "3px")
 
 
 def row_labels(mode: str) -> Dict[str, str]:
-    """The table's row names: start, best, last, sgbm and truth (the true disparity)."""
+    """The table's row names: start, best, last, adapted (best.pt blended with the start, a row
+    only where --blend < 1), sgbm and truth (the true disparity)."""
     name = MODE_NAMES.get(mode, mode)
-    return {"start": START, "best": f"{name} best.pt", "last": f"{name} last.pt", "sgbm": SGBM,
-            "truth": TRUTH}
+    return {"start": START, "best": f"{name} best.pt", "last": f"{name} last.pt",
+            "adapted": f"{name} {ADAPTED}", "sgbm": SGBM, "truth": TRUTH}
 
 
 def test_sets(run: ZoleRun):
@@ -170,16 +172,19 @@ def adaptation_report(target: tuple, source: tuple, mode: str, best_iteration: O
     else:
         text.append(f"- best.pt is not the start: it is the model of iteration {best_iteration} "
                     f"of {iterations}.")
+    handed_on = labels["adapted"] if labels["adapted"] in target_rows else labels["best"]
     truth = target_rows.get(labels["truth"])
     if truth is not None and truth.get("psnr_db") is not None:
-        gain = target_rows[labels["best"]].get("psnr_db")
-        share = (f"; {labels['best']} gains {gain:+.2f} dB of them" if gain is not None else "")
+        gain = target_rows[handed_on].get("psnr_db")
+        share = (f"; {handed_on} gains {gain:+.2f} dB of them" if gain is not None else "")
         text.append(f"- {labels['truth']}: {truth['psnr_db']:+.2f} dB over the start, the PSNR "
                     f"gain of a model that matched exactly (the two cameras differ, so even the "
                     f"truth does not reproduce the left view){share}. A row above the truth fits "
                     f"pixel values where its disparity is wrong.")
     verdicts = {}
-    for which in ("best", "last"):
+    for which in ("best", "last", "adapted"):
+        if labels[which] not in source_rows:
+            continue
         change = source_rows[labels[which]].get("3px_rel")
         verdicts[which] = None if change is None else change <= SOURCE_TOLERANCE
         if change is not None:
@@ -220,6 +225,8 @@ def train_and_report(run: ZoleRun, argv, report: bool = True) -> int:
     nets = {labels["start"]: load_checkpoint(run.checkpoint),
             labels["best"]: load_checkpoint(os.path.join(run.out, "best.pt")),
             labels["last"]: load_checkpoint(os.path.join(run.out, "last.pt"))}
+    if run.zole.blend != 1:
+        nets[labels["adapted"]] = load_checkpoint(os.path.join(run.out, ADAPTED))
     scale = run.zole.test_scale
     predictors = {name: model_predictor(net, scale=scale) for name, net in nets.items()}
     (target_name, target, target_gt, _), (source_name, source, _, _) = test_sets(run)
@@ -244,7 +251,8 @@ def train_and_report(run: ZoleRun, argv, report: bool = True) -> int:
                        hide_ground_truth=True)
     samples = [val[i] for i in range(min(3, len(val)))]
     columns = {}
-    for key, title in (("start", "before"), ("best", "after (best.pt)")):
+    after = ("adapted", f"after ({ADAPTED})") if labels["adapted"] in predictors else ("best", "after (best.pt)")
+    for key, title in (("start", "before"), after):
         predict = predictors[labels[key]]
         batches = [collate_stereo([s]) for s in samples]
         columns[title] = [predict(b["left"], b["right"])[0, 0].numpy() for b in batches]

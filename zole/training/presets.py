@@ -68,8 +68,16 @@ ZOLE_PRESETS = {
 # otherwise), and validation on 96 pairs every 120 iterations instead of 24 every 60 (24 pairs
 # picked best.pt noisily). Adopted by a rule written before the runs, on batch seeds 3-5 that
 # the choice had not been made on (docs/RESULTS.md, "The source split's loss").
+#
+# Since 25 Dec 2026 also: the model handed on (adapted.pt) is best.pt blended with the start,
+# 0.3 x the start's weights + 0.7 x best.pt's. The fine-tuning's source loss lies in the
+# low-texture background that the network fills from context, where the phone gains lie too;
+# the blend keeps most of the phone gain and about a third less of the source loss. Adopted
+# by a rule written before it was applied to batch seeds 2-5 (docs/RESULTS.md, "Blending the
+# adapted weights with the start").
 DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
-                "lr": 2.5e-5, "synthetic_scale": 4 / 3, "num_val": 96, "val_every": 120}
+                "lr": 2.5e-5, "synthetic_scale": 4 / 3, "num_val": 96, "val_every": 120,
+                "blend": 0.7}
 # make demo's run length. With DEMO_CHANGES and batch seeds 0-2, run on to 600 iterations,
 # validation picked iterations 600, 480 and 180: beyond 360 in two seeds, the rule fixed before
 # those runs for taking 600 (docs/RESULTS.md, "Half the learning rate"). tools/reproduce.py's

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Tuple
@@ -61,7 +62,7 @@ from zole.data.factory import KINDS, make_dataset
 from zole.inference import predict_tensor
 from zole.metrics import psnr, warp_right_to_left
 from zole.models import make_trainable
-from zole.pt_format import model_with_weights
+from zole.pt_format import model_with_weights, read_checkpoint, save_checkpoint
 from zole.evaluation import evaluate, model_predictor
 
 from .engine import all_finite, build_optimizer, cosine_learning_rate, finite_predictions
@@ -107,7 +108,9 @@ def cpu_preset(run: ZoleRun) -> ZoleRun:
 
 
 # What tools/train_zole.py's report (zole_report.train_and_report) writes into OUT besides the run.
-REPORT_FILES = ("results.md", "results.json", "validation_psnr.png", "comparison.png")
+# The model a finished run hands on (export it, adapt from it): best.pt blended with the start.
+ADAPTED = "adapted.pt"
+REPORT_FILES = (ADAPTED, "results.md", "results.json", "validation_psnr.png", "comparison.png")
 
 
 def presets() -> Dict[str, ZoleRun]:
@@ -164,6 +167,8 @@ def _check(run: ZoleRun) -> None:
                         ("--synthetic-scale", cfg.synthetic_scale)):
         if not (math.isfinite(value) and value > 0):
             raise UserError(f"{flag} must be > 0, got {value}")
+    if not (math.isfinite(cfg.blend) and 0 < cfg.blend <= 1):
+        raise UserError(f"--blend must be in (0, 1] (1: best.pt's weights), got {cfg.blend}")
     if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
         raise UserError(f"--pseudo-check must be >= 0 (0: off), got {cfg.pseudo_check}")
     for size in cfg.crop:
@@ -575,8 +580,45 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     log.jsonl, validation.jsonl, best.pt, last.pt}. The flags and OUT are checked first
     (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
-    return launch(run, run.zole.batch_size, lambda dist_info: _parts(run, dist_info), argv=argv,
-                  outputs=REPORT_FILES, stop_after=stop_after, progress=progress)
+    model, result = launch(run, run.zole.batch_size, lambda dist_info: _parts(run, dist_info),
+                           argv=argv, outputs=REPORT_FILES, stop_after=stop_after,
+                           progress=progress)
+    if not result.stopped_early and int(os.environ.get("RANK", "0")) == 0:
+        write_adapted(run)
+    return model, result
+
+
+def blended_weights(start: Dict[str, torch.Tensor], adapted: Dict[str, torch.Tensor],
+                    share: float) -> Dict[str, torch.Tensor]:
+    """(1 - share) x ``start`` + share x ``adapted``, entry by entry (two state_dicts of the
+    same network); entries that are not floating point (counters) are ``adapted``'s. Fine-tuning
+    from ``start`` with a small rate stays in one basin, so the blend is a network in between:
+    WiSE-FT's weight-space ensemble (Wortsman et al., CVPR 2022), which keeps more of what the
+    start model knew of the source domain for part of the adaptation."""
+    if start.keys() != adapted.keys():
+        raise ValueError("the two networks' weights have different entries: not the same network")
+    return {name: (1 - share) * start[name] + share * value if value.is_floating_point() else value
+            for name, value in adapted.items()}
+
+
+def write_adapted(run: ZoleRun) -> str:
+    """OUT/adapted.pt (atomically): best.pt (last.pt in a run with no validation) blended with
+    the start model by ``--blend`` (``blended_weights``; 1: best.pt's weights), with best.pt's
+    metadata and the blend recorded. Returns its path."""
+    out = os.path.join(run.out, "best.pt")
+    if not os.path.isfile(out):
+        out = os.path.join(run.out, "last.pt")
+    adapted = load_checkpoint(out)
+    share = run.zole.blend
+    if share != 1:
+        start = load_checkpoint(run.checkpoint)
+        adapted.load_state_dict(blended_weights(start.state_dict(), adapted.state_dict(), share))
+    metadata = dict(read_checkpoint(out).get("metadata") or {})
+    metadata.update({"blend": share, "blended_from": os.path.basename(out),
+                     "blended_with": run.checkpoint or DEFAULT_CHECKPOINT.name})
+    path = os.path.join(run.out, ADAPTED)
+    save_checkpoint(path, adapted, metadata)
+    return path
 
 
 def _parts(run: ZoleRun, dist_info) -> RunParts:
@@ -603,7 +645,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                     metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close)
 
 
-__all__ = ["ZoleRun", "DEFAULT_PRESET", "REPORT_FILES", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
+__all__ = ["ZoleRun", "ADAPTED", "DEFAULT_PRESET", "REPORT_FILES", "blended_weights", "write_adapted", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
            "left_right_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
            "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
