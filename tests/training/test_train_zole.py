@@ -237,6 +237,22 @@ def test_a_run_hands_on_best_pt_blended_with_the_start(tiny_checkpoint, tiny_arg
     assert metadata["recipe"]["zole"]["blend"] == share
 
 
+def test_a_finished_run_is_blended_anew_by_resume(tiny_checkpoint, tiny_args, tmp_path):
+    args = lambda *extra: tiny_args(tiny_checkpoint, tmp_path, "--iterations", "2",  # noqa: E731
+                                    "--val-every", "1", *extra)
+    train_zole(_run(args()), argv=["test"], progress=False)
+    best = load_checkpoint(str(tmp_path / "best.pt")).state_dict()
+    assert all(torch.equal(value, best[key]) for key, value in
+               load_checkpoint(str(tmp_path / zole_train.ADAPTED)).state_dict().items())
+    train_zole(_run(args("--resume", "--blend", "0.5")), argv=["test"], progress=False)
+    start = load_checkpoint(tiny_checkpoint).state_dict()
+    adapted = load_checkpoint(str(tmp_path / zole_train.ADAPTED)).state_dict()
+    assert torch.equal(load_checkpoint(str(tmp_path / "best.pt")).state_dict()["conv1.weight"],
+                       best["conv1.weight"])  # the training did not move
+    assert torch.allclose(adapted["conv1.weight"], 0.5 * (start["conv1.weight"] + best["conv1.weight"]),
+                          atol=1e-6)
+
+
 def test_a_zoom_below_one_warns(tiny_args, tmp_path, capsys):
     run = _run(tiny_args(str(tmp_path / "absent.pt"), tmp_path / "out", "--zoom", "0.5"))
     with pytest.raises(FileNotFoundError):  # warned first, then stopped by the checkpoint

@@ -193,8 +193,11 @@ class Interrupted(Exception):
 
 
 def _comparable(recipe: dict) -> dict:
-    """The settings that change a run's result (JSON-normalised)."""
+    """The settings that change a run's training (JSON-normalised): not where it ran, nor
+    --blend, which mixes the finished run's best.pt with the start afterwards."""
     recipe = json.loads(json.dumps(recipe))
+    if isinstance(recipe.get("zole"), dict):
+        recipe["zole"].pop("blend", None)
     return {key: value for key, value in recipe.items()
             if key not in ("resume", "overwrite", "out", "threads", "workers", "device")}
 

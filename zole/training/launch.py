@@ -33,9 +33,9 @@ class RunOptions(ComputeOptions):
     resume: bool = field(default=False, metadata={"help": "continue the run in OUT from OUT/last.pt; "
                                                           "only the schedule (--iterations, and --lr-steps "
                                                           "where the trainer has one), --val-every, "
-                                                          "--threads, --workers and --device may differ "
-                                                          "from the "
-                                                          "run's settings"})
+                                                          "--threads, --workers, --device and "
+                                                          "train_zole.py's --blend may differ "
+                                                          "from the run's settings"})
     overwrite: bool = field(default=False, metadata={"help": "start OUT afresh: delete the run it holds (last.pt, "
                                                              "best.pt, the logs and reports) once this one is "
                                                              "set up"})
