@@ -58,6 +58,7 @@ from zole.report import (check_section, markdown_table, plot_validation_curves, 
 from zole.experiments.scale_diversity import (format_resolution, jsonable_metrics,
                                   save_zoom_strip, scale_diversity, scales_of)
 from zole.experiments.zole_report import TRUTH, ground_truth_photometric
+from zole.training.engine import recipe_differences
 from zole.training.presets import DEMO_CHANGES, DEMO_ITERATIONS
 from zole.training.zole_train import (ADAPTED, ZoleRun, cpu_preset, num_test_pairs, train_zole,
                                       write_adapted)
@@ -192,14 +193,11 @@ class Interrupted(Exception):
     """A training run stopped by Ctrl-C (its last.pt is saved; rerunning continues it)."""
 
 
-def _comparable(recipe: dict) -> dict:
-    """The settings that change a run's training (JSON-normalised): not where it ran, nor
-    --blend, which mixes the finished run's best.pt with the start afterwards."""
-    recipe = json.loads(json.dumps(recipe))
-    if isinstance(recipe.get("zole"), dict):
-        recipe["zole"].pop("blend", None)
-    return {key: value for key, value in recipe.items()
-            if key not in ("resume", "overwrite", "out", "threads", "workers", "device")}
+# What a finished or interrupted run in OUT/runs/MODE may differ in from the run asked for and
+# still be reused: where it ran, and --blend, which mixes the finished run's best.pt with the
+# start afterwards. Settings the run did not record (fields added since) are not compared
+# (``recipe_differences``, as --resume does).
+REUSABLE = ("resume", "overwrite", "out", "threads", "workers", "device", "blend")
 
 
 def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
@@ -209,7 +207,7 @@ def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
     if os.path.isfile(last):
         contents = read_checkpoint(last)
         recipe = (contents.get("metadata") or {}).get("recipe")
-        if recipe is None or _comparable(recipe) != _comparable(to_jsonable(run)):
+        if recipe is None or recipe_differences(recipe, to_jsonable(run), REUSABLE):
             raise UserError(f"{run.out} holds a run with other settings; remove it or choose "
                             f"another --out")
         state = contents["training_state"]
