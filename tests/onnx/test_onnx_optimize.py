@@ -10,8 +10,8 @@ import torch.nn.functional as F
 
 from zole.models import build_model
 from zole.onnx.export import export_network
-from zole.onnx.optimize import (NCHWC_BLOCK, subpixel_weight, subpixel_weight_inverse,
-                                unfold_weights)
+from zole.onnx.optimize import (NCHWC_BLOCK, space_to_depth_weight, space_to_depth_weight_inverse,
+                                subpixel_weight, subpixel_weight_inverse, unfold_weights)
 
 
 def test_subpixel_weight_is_the_deconvolution():
@@ -81,6 +81,9 @@ def test_rewrites_keep_the_result_and_the_weight_names(model):
     assert {tensor.name for tensor in optimized.graph.initializer} == keys
     folded_names = {tensor.name for tensor in folded.graph.initializer}
     assert any(name.endswith("/subpixel") for name in folded_names)
+    # conv1 (7 x 7, stride 2, 3 channels) on a space-to-depth input in the quantiser's export only
+    assert ops["folded"]["SpaceToDepth"] == 1 and ops["optimized"]["SpaceToDepth"] == 0
+    assert "conv1.weight/space_to_depth" in folded_names and "conv1.weight" not in folded_names
     arrays = {t.name: onnx.numpy_helper.to_array(t) for t in folded.graph.initializer}
     arrays.update(unfold_weights(arrays))
     for key in keys:
@@ -92,6 +95,24 @@ def test_rewrites_keep_the_result_and_the_weight_names(model):
     assert np.abs(reference).max() > 0.1
     for graph in (optimized, folded):
         np.testing.assert_allclose(_run(graph, feed), reference, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("kernel", [3, 5, 7])
+def test_a_stride_two_convolution_is_a_stride_one_one_on_space_to_depth(kernel):
+    rng = np.random.default_rng(kernel)
+    weight = rng.standard_normal((5, 3, kernel, kernel)).astype(np.float32)
+    blocked = space_to_depth_weight(weight)
+    p = (kernel - 1) // 2
+    assert blocked.shape == (5, 12, p + 1, p + 1)
+    assert np.array_equal(space_to_depth_weight_inverse(blocked), weight)
+    x = torch.from_numpy(rng.standard_normal((2, 3, 20, 28)).astype(np.float32))
+    expected = torch.nn.functional.conv2d(x, torch.from_numpy(weight), stride=2, padding=p)
+    # ONNX SpaceToDepth: channel (2 py + px) C + c holds x[c, 2 i + py, 2 j + px]
+    stacked = x.reshape(2, 3, 10, 2, 14, 2).permute(0, 3, 5, 1, 2, 4).reshape(2, 12, 10, 14)
+    padded = torch.nn.functional.pad(stacked, (-(-p // 2), p // 2, -(-p // 2), p // 2))
+    got = torch.nn.functional.conv2d(padded, torch.from_numpy(blocked))
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
 def test_no_dead_nodes_and_conv2_reads_conv1s_stacked_output(model):

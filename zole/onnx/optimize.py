@@ -42,7 +42,8 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-__all__ = ["NCHWC_BLOCK", "drop_dead_nodes", "optimize_for_cpu", "split_thin_concat_inputs",
+__all__ = ["NCHWC_BLOCK", "drop_dead_nodes", "optimize_for_cpu", "space_to_depth_stems",
+           "space_to_depth_weight", "space_to_depth_weight_inverse", "split_thin_concat_inputs",
            "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
            "unfold_weights"]
 
@@ -55,6 +56,7 @@ _CHANNEL_PRESERVING = ("LeakyRelu", "Relu", "Div", "Mul", "Identity")
 _SUBPIXEL_TAPS = ((3, 1), (2, 0))
 SUBPIXEL_SUFFIX = "/subpixel"
 SLICE_SUFFIX = "/in_"
+SPACE_TO_DEPTH_SUFFIX = "/space_to_depth"
 
 
 def subpixel_weight(weight: np.ndarray) -> np.ndarray:
@@ -82,13 +84,47 @@ def subpixel_weight_inverse(phase_weight: np.ndarray) -> np.ndarray:
     return weight
 
 
+def space_to_depth_weight(weight: np.ndarray) -> np.ndarray:
+    """Weight co x ci x k x k of a stride-2 convolution padded by p = (k - 1) / 2 (k odd) ->
+    the co x 4 ci x (p + 1) x (p + 1) weight of the same convolution on SpaceToDepth(x, 2)
+    (channel (2 py + px) ci + c holds x[c, 2 i + py, 2 j + px]), stride 1, padded by
+    ceil(p / 2) before and floor(p / 2) after: tap (ky, kx) reads x at 2 Y - p + ky, which is
+    block Y + (ky - p - py) / 2 at parity py = (ky - p) mod 2. The taps past k stay zero."""
+    c_out, c_in, k = weight.shape[0], weight.shape[1], weight.shape[2]
+    p, before = (k - 1) // 2, -(-((k - 1) // 2) // 2)
+    out = np.zeros((c_out, 4 * c_in, p + 1, p + 1), dtype=weight.dtype)
+    for ky in range(k):
+        py, qy = (ky - p) % 2, (ky - p - (ky - p) % 2) // 2 + before
+        for kx in range(k):
+            px, qx = (kx - p) % 2, (kx - p - (kx - p) % 2) // 2 + before
+            out[:, (2 * py + px) * c_in:(2 * py + px + 1) * c_in, qy, qx] = weight[:, :, ky, kx]
+    return out
+
+
+def space_to_depth_weight_inverse(blocked: np.ndarray) -> np.ndarray:
+    """Inverse of ``space_to_depth_weight``: co x 4 ci x (p + 1) x (p + 1) -> co x ci x k x k,
+    k = 2 p + 1."""
+    c_out, c_in, p = blocked.shape[0], blocked.shape[1] // 4, blocked.shape[2] - 1
+    k, before = 2 * p + 1, -(-p // 2)
+    weight = np.empty((c_out, c_in, k, k), dtype=blocked.dtype)
+    for ky in range(k):
+        py, qy = (ky - p) % 2, (ky - p - (ky - p) % 2) // 2 + before
+        for kx in range(k):
+            px, qx = (kx - p) % 2, (kx - p - (kx - p) % 2) // 2 + before
+            weight[:, :, ky, kx] = blocked[:, (2 * py + px) * c_in:(2 * py + px + 1) * c_in, qy, qx]
+    return weight
+
+
 def unfold_weights(arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
     """The original tensors of ``fold=True`` initializers: ``<key>/subpixel`` (weight or
-    tiled bias) and the input-channel slices ``<key>/in_<start>_<stop>`` (concatenated)."""
+    tiled bias), ``<key>/space_to_depth`` and the input-channel slices
+    ``<key>/in_<start>_<stop>`` (concatenated)."""
     found: Dict[str, np.ndarray] = {}
     slices: Dict[str, List] = {}
     for name, array in arrays.items():
-        if name.endswith(SUBPIXEL_SUFFIX):
+        if name.endswith(SPACE_TO_DEPTH_SUFFIX):
+            found[name[: -len(SPACE_TO_DEPTH_SUFFIX)]] = space_to_depth_weight_inverse(array)
+        elif name.endswith(SUBPIXEL_SUFFIX):
             key = name[: -len(SUBPIXEL_SUFFIX)]
             found[key] = (subpixel_weight_inverse(array) if array.ndim == 4
                           else array[: array.shape[0] // 4])
@@ -272,6 +308,49 @@ def subpixel_deconvolutions(model: onnx.ModelProto, fold: bool = False) -> int:
     return count
 
 
+def _is_thin_stride2_stem(node: onnx.NodeProto, weight: Optional[np.ndarray]) -> bool:
+    attributes = _attributes(node)
+    if node.op_type != "Conv" or weight is None or weight.ndim != 4:
+        return False
+    k = int(weight.shape[2])
+    return (weight.shape[1] < NCHWC_BLOCK // 4 and k == weight.shape[3] and k % 2 == 1 and k > 1
+            and list(attributes.get("strides", [1, 1])) == [2, 2]
+            and list(attributes.get("pads", [0, 0, 0, 0])) == [(k - 1) // 2] * 4
+            and attributes.get("group", 1) == 1
+            and list(attributes.get("dilations", [1, 1])) == [1, 1]
+            and attributes.get("auto_pad", b"NOTSET") in (b"NOTSET", "NOTSET"))
+
+
+def space_to_depth_stems(model: onnx.ModelProto) -> int:
+    """Rewrite in place, with the weights stored (``fold=True`` only): each stride-2 Conv of an
+    odd k x k kernel on fewer than 4 input channels (conv1: 7 x 7 on the 3 colour channels) as
+    a stride-1 Conv of ``space_to_depth_weight`` on SpaceToDepth(input, 2), 4x the channels,
+    a quarter of the pixels. The same sums, the taps past k being zeros. Measured
+    (docs/int8.md): onnxruntime's uint8 QLinearConv of a 3-channel 7 x 7 stride-2 stem is slower
+    than its float32 Conv, while the 12-channel 4 x 4 stride-1 one runs twice as fast; in
+    float32 the rewrite is slower, so only the quantiser's export takes it. SpaceToDepth has
+    no uint8 kernel in onnxruntime, so it stays float, before the stem's input is quantised.
+    Returns the number of Convs rewritten."""
+    rewriter = _Rewriter(model)
+    count = 0
+    for node in model.graph.node:
+        weight = rewriter.weights.get(node.input[1]) if node.op_type == "Conv" else None
+        if not _is_thin_stride2_stem(node, weight):
+            rewriter.nodes.append(node)
+            continue
+        rewriter.prefix = node.name + SPACE_TO_DEPTH_SUFFIX + "/"
+        p = (int(weight.shape[2]) - 1) // 2
+        blocked = rewriter.node("SpaceToDepth", [node.input[0]], "input", blocksize=2)
+        weight_name = rewriter.initializer(node.input[1] + SPACE_TO_DEPTH_SUFFIX,
+                                           space_to_depth_weight(weight))
+        rewriter.node("Conv", [blocked, weight_name] + list(node.input[2:]), "conv",
+                      outputs=node.output, kernel_shape=[p + 1, p + 1], strides=[1, 1],
+                      pads=[-(-p // 2)] * 2 + [p // 2] * 2)
+        count += 1
+    rewriter.finish()
+    return count
+
+
 def drop_dead_nodes(model: onnx.ModelProto) -> int:
     """Remove, in place, the nodes that no graph output depends on (the Concat that a
     rewritten Conv read: onnxruntime would still run it). Returns how many it removed."""
@@ -297,11 +376,14 @@ def _drop_unused_initializers(model: onnx.ModelProto) -> None:
 def optimize_for_cpu(model: onnx.ModelProto, fold: bool = False) -> Dict[str, int]:
     """Both rewrites, in place (the channel split first: it reads the ConvTranspose weights
     that give the flow's single channel), then ``drop_dead_nodes``. ``fold``: store the
-    rearranged weights (and drop the originals) instead of computing them in the graph.
+    rearranged weights (and drop the originals) instead of computing them in the graph, and
+    ``space_to_depth_stems`` (the quantiser's export: it pays in int8 only).
     Returns how many nodes each step rewrote or removed."""
     counts = {"split_thin_concat_inputs": split_thin_concat_inputs(model, fold=fold),
-              "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold),
-              "drop_dead_nodes": drop_dead_nodes(model)}
+              "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold)}
+    if fold:
+        counts["space_to_depth_stems"] = space_to_depth_stems(model)
+    counts["drop_dead_nodes"] = drop_dead_nodes(model)
     if fold:
         _drop_unused_initializers(model)
     return counts
