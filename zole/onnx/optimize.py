@@ -193,6 +193,18 @@ class _Rewriter:
         del self.graph.node[:]
         self.graph.node.extend(self.nodes)
 
+    def each(self, op_type: str, matches):
+        """The (node, weight) of each ``op_type`` node of the graph for which ``matches(node,
+        weight)`` holds, its weight the initializer of its second input (None if it has none),
+        the rewriter's prefix set to the node's name; every other node is kept as it is."""
+        for node in list(self.graph.node):
+            weight = self.weights.get(node.input[1]) if node.op_type == op_type else None
+            if not matches(node, weight):
+                self.nodes.append(node)
+                continue
+            self.prefix = node.name
+            yield node, weight
+
 
 def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK,
                              fold: bool = False) -> int:
@@ -261,12 +273,8 @@ def subpixel_deconvolutions(model: onnx.ModelProto, fold: bool = False) -> int:
     """Rewrite in place (see the module docstring); returns the number of ConvTransposes."""
     rewriter = _Rewriter(model)
     count = 0
-    for node in model.graph.node:
-        weight = rewriter.weights.get(node.input[1]) if node.op_type == "ConvTranspose" else None
-        if not _is_release_deconvolution(node, weight):
-            rewriter.nodes.append(node)
-            continue
-        rewriter.prefix = node.name + "/subpixel/"
+    for node, weight in rewriter.each("ConvTranspose", _is_release_deconvolution):
+        rewriter.prefix += "/subpixel/"
         c_in, c_out = int(weight.shape[0]), int(weight.shape[1])
         bias = node.input[2] if len(node.input) > 2 and node.input[2] else None
         if fold:
@@ -333,12 +341,8 @@ def space_to_depth_stems(model: onnx.ModelProto) -> int:
     Returns the number of Convs rewritten."""
     rewriter = _Rewriter(model)
     count = 0
-    for node in model.graph.node:
-        weight = rewriter.weights.get(node.input[1]) if node.op_type == "Conv" else None
-        if not _is_thin_stride2_stem(node, weight):
-            rewriter.nodes.append(node)
-            continue
-        rewriter.prefix = node.name + SPACE_TO_DEPTH_SUFFIX + "/"
+    for node, weight in rewriter.each("Conv", _is_thin_stride2_stem):
+        rewriter.prefix += SPACE_TO_DEPTH_SUFFIX + "/"
         p = (int(weight.shape[2]) - 1) // 2
         blocked = rewriter.node("SpaceToDepth", [node.input[0]], "input", blocksize=2)
         weight_name = rewriter.initializer(node.input[1] + SPACE_TO_DEPTH_SUFFIX,
