@@ -251,7 +251,8 @@ def train_and_report(run: ZoleRun, argv, report: bool = True) -> int:
                        hide_ground_truth=True)
     samples = [val[i] for i in range(min(3, len(val)))]
     columns = {}
-    after = ("adapted", f"after ({ADAPTED})") if labels["adapted"] in predictors else ("best", "after (best.pt)")
+    after = (("adapted", f"after ({ADAPTED})") if labels["adapted"] in predictors
+             else ("best", "after (best.pt)"))
     for key, title in (("start", "before"), after):
         predict = predictors[labels[key]]
         batches = [collate_stereo([s]) for s in samples]

@@ -107,8 +107,9 @@ def cpu_preset(run: ZoleRun) -> ZoleRun:
     return with_leaves(run, ZOLE_PRESETS["cpu"])
 
 
-# What tools/train_zole.py's report (zole_report.train_and_report) writes into OUT besides the run.
-# The model a finished run hands on (export it, adapt from it): best.pt blended with the start.
+# What a run writes into OUT besides the trainer's own files, removed too by --overwrite: the
+# model a finished run hands on (export it, adapt from it: best.pt blended with the start,
+# ``write_adapted``), then the report's files (zole_report.train_and_report).
 ADAPTED = "adapted.pt"
 REPORT_FILES = (ADAPTED, "results.md", "results.json", "validation_psnr.png", "comparison.png")
 
@@ -577,7 +578,8 @@ def _photometric(metrics: dict) -> dict:
 
 def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progress: bool = True):
     """Run Algorithm 1; returns (model, RunResult). Writes OUT/{config.json, command.sh,
-    log.jsonl, validation.jsonl, best.pt, last.pt}. The flags and OUT are checked first
+    log.jsonl, validation.jsonl, best.pt, last.pt} and, once it finishes, adapted.pt
+    (``write_adapted``). The flags and OUT are checked first
     (``RunFolder``: a run already there needs --resume or --overwrite)."""
     _check(run)
     model, result = launch(run, run.zole.batch_size, lambda dist_info: _parts(run, dist_info),
