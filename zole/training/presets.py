@@ -75,9 +75,15 @@ ZOLE_PRESETS = {
 # the blend keeps most of the phone gain and about a third less of the source loss. Adopted
 # by a rule written before it was applied to batch seeds 2-5 (docs/RESULTS.md, "Blending the
 # adapted weights with the start").
+#
+# And twice the paper's share of target pairs per batch (0.38 instead of 0.19): with the blend
+# it beat the demo on every mean of batch seeds 0-2 and then, by a rule written before those
+# runs, of seeds 3-5 (phone 8.65% against 8.99%, +0.415 against +0.388 dB, source +3.9% against
+# +4.3%; docs/RESULTS.md, "Twice the paper's target share, with the blend"). The cpu and paper
+# presets keep the paper's 0.19.
 DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
                 "lr": 2.5e-5, "synthetic_scale": 4 / 3, "num_val": 96, "val_every": 120,
-                "blend": 0.7}
+                "blend": 0.7, "target_fraction": 0.38}
 # make demo's run length. With DEMO_CHANGES and batch seeds 0-2, run on to 600 iterations,
 # validation picked iterations 600, 480 and 180: beyond 360 in two seeds, the rule fixed before
 # those runs for taking 600 (docs/RESULTS.md, "Half the learning rate"). tools/reproduce.py's
