@@ -690,7 +690,7 @@ def test_resume_is_exact_and_refuses_other_settings(tiny_checkpoint, tiny_args, 
     assert message.startswith(f"--resume: {split_dir / 'last.pt'} was trained with other settings: ")
     for difference in ("--batch-size 4 (the run) vs 2 (now)", "--lr 5e-05 (the run) vs 0.0001 (now)",
                        "--proxy-max-disparity 32 (the run) vs 64 (now)", "(the run used --preset cpu)",
-                       "may change only --iterations, --val-every, --threads, --workers, --device;"):
+                       "may change only --iterations, --val-every, --threads, --workers, --device, --blend;"):
         assert difference in message, difference
     assert _digest(split_dir) == before  # refused runs change nothing, config.json included
     _, second = train_zole(again("--resume", "--val-every", "3"), argv=["test"], progress=False)
@@ -703,8 +703,8 @@ def test_resume_is_exact_and_refuses_other_settings(tiny_checkpoint, tiny_args, 
     validated = [json.loads(line)["iteration"] for line in open(split_dir / "validation.jsonl")]
     assert logged == [1, 2, 3, 4] and validated == [0, 1, 2, 3, 4]
     assert json.load(open(split_dir / "config.json"))["zole"]["val_every"] == 3
-    assert sorted(os.listdir(split_dir)) == ["best.pt", "command.sh", "config.json", "last.pt",
-                                             "log.jsonl", "validation.jsonl"]  # no lock, no .tmp
+    assert sorted(os.listdir(split_dir)) == ["adapted.pt", "best.pt", "command.sh", "config.json",
+                                             "last.pt", "log.jsonl", "validation.jsonl"]  # no lock, no .tmp
 
 
 def test_overwrite_starts_the_folder_afresh(tiny_checkpoint, tiny_args, tmp_path):
