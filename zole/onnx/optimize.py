@@ -84,34 +84,40 @@ def subpixel_weight_inverse(phase_weight: np.ndarray) -> np.ndarray:
     return weight
 
 
-def space_to_depth_weight(weight: np.ndarray) -> np.ndarray:
-    """Weight co x ci x k x k of a stride-2 convolution padded by p = (k - 1) / 2 (k odd) ->
-    the co x 4 ci x (p + 1) x (p + 1) weight of the same convolution on SpaceToDepth(x, 2)
-    (channel (2 py + px) ci + c holds x[c, 2 i + py, 2 j + px]), stride 1, padded by
-    ceil(p / 2) before and floor(p / 2) after: tap (ky, kx) reads x at 2 Y - p + ky, which is
-    block Y + (ky - p - py) / 2 at parity py = (ky - p) mod 2. The taps past k stay zero."""
-    c_out, c_in, k = weight.shape[0], weight.shape[1], weight.shape[2]
-    p, before = (k - 1) // 2, -(-((k - 1) // 2) // 2)
-    out = np.zeros((c_out, 4 * c_in, p + 1, p + 1), dtype=weight.dtype)
+def _space_to_depth_taps(k: int):
+    """(ky, kx, block channel group 2 py + px, qy, qx) of each tap of a k x k kernel (k odd,
+    p = (k - 1) / 2): tap (ky, kx) of the stride-2 convolution reads x at 2 Y - p + ky, which
+    is block Y + (ky - p - py) / 2 at parity py = (ky - p) mod 2, tap qy of the stride-1
+    convolution padded by ceil(p / 2) before."""
+    p = (k - 1) // 2
+    before = -(-p // 2)
     for ky in range(k):
         py, qy = (ky - p) % 2, (ky - p - (ky - p) % 2) // 2 + before
         for kx in range(k):
             px, qx = (kx - p) % 2, (kx - p - (kx - p) % 2) // 2 + before
-            out[:, (2 * py + px) * c_in:(2 * py + px + 1) * c_in, qy, qx] = weight[:, :, ky, kx]
+            yield ky, kx, 2 * py + px, qy, qx
+
+
+def space_to_depth_weight(weight: np.ndarray) -> np.ndarray:
+    """Weight co x ci x k x k of a stride-2 convolution padded by p = (k - 1) / 2 (k odd) ->
+    the co x 4 ci x (p + 1) x (p + 1) weight of the same convolution on SpaceToDepth(x, 2)
+    (channel (2 py + px) ci + c holds x[c, 2 i + py, 2 j + px]), stride 1, padded by
+    ceil(p / 2) before and floor(p / 2) after (``_space_to_depth_taps``). The taps past k stay
+    zero."""
+    c_out, c_in, k = weight.shape[0], weight.shape[1], weight.shape[2]
+    out = np.zeros((c_out, 4 * c_in, (k + 1) // 2, (k + 1) // 2), dtype=weight.dtype)
+    for ky, kx, group, qy, qx in _space_to_depth_taps(k):
+        out[:, group * c_in:(group + 1) * c_in, qy, qx] = weight[:, :, ky, kx]
     return out
 
 
 def space_to_depth_weight_inverse(blocked: np.ndarray) -> np.ndarray:
     """Inverse of ``space_to_depth_weight``: co x 4 ci x (p + 1) x (p + 1) -> co x ci x k x k,
     k = 2 p + 1."""
-    c_out, c_in, p = blocked.shape[0], blocked.shape[1] // 4, blocked.shape[2] - 1
-    k, before = 2 * p + 1, -(-p // 2)
+    c_out, c_in, k = blocked.shape[0], blocked.shape[1] // 4, 2 * blocked.shape[2] - 1
     weight = np.empty((c_out, c_in, k, k), dtype=blocked.dtype)
-    for ky in range(k):
-        py, qy = (ky - p) % 2, (ky - p - (ky - p) % 2) // 2 + before
-        for kx in range(k):
-            px, qx = (kx - p) % 2, (kx - p - (kx - p) % 2) // 2 + before
-            weight[:, :, ky, kx] = blocked[:, (2 * py + px) * c_in:(2 * py + px + 1) * c_in, qy, qx]
+    for ky, kx, group, qy, qx in _space_to_depth_taps(k):
+        weight[:, :, ky, kx] = blocked[:, group * c_in:(group + 1) * c_in, qy, qx]
     return weight
 
 

@@ -184,10 +184,9 @@ LOCK_FILE = "train.lock"
 # best.pt is the best of the validations that ran. --threads, --device and --out say where it
 # runs (threads and devices change the order of floating-point sums, so the weights agree to rounding, ~1e-10, not bit
 # for bit), --workers who makes the batches (the same batches); --preset only picks values,
-# and those are compared one by one. train_zole.py's --blend only mixes the finished run's
-# best.pt with the start into adapted.pt, after the training.
-RESUMABLE = ("iterations", "lr_steps", "val_every", "threads", "workers", "device", "blend",
-             "out", "resume", "overwrite", "preset")
+# and those are compared one by one. A trainer adds its own (train_zole.py: --blend).
+RESUMABLE = ("iterations", "lr_steps", "val_every", "threads", "workers", "device", "out",
+             "resume", "overwrite", "preset")
 _NOT_SETTINGS = ("out", "resume", "overwrite", "preset")
 # zole.checkpoint.atomic_write's temporary files: .NAME.PID.HEX.tmp
 _TEMPORARY = re.compile(r"\.(?P<name>.+)\.\d+\.[0-9a-f]+\.tmp")

@@ -93,14 +93,14 @@ def ddp_wrapped(model: torch.nn.Module, dist_info: Distributed) -> torch.nn.Modu
 
 def launch(run: RunOptions, batch_size: int, build: Callable[[Distributed], RunParts],
            argv=None, outputs: Sequence[str] = (), stop_after: Optional[int] = None,
-           progress: bool = True):
+           progress: bool = True, resumable: Sequence[str] = RESUMABLE):
     """Set up and run one training run; returns ``(model, RunResult)``. ``run``: the trainer's
     run dataclass (a ``RunOptions``); ``build(dist_info)`` makes its parts once OUT is held,
     the threads set and the seed drawn; ``outputs``: the files besides the run's own that
-    --overwrite removes. Writes OUT/{config.json, command.sh, log.jsonl, validation.jsonl,
+    --overwrite removes; ``resumable``: the settings a --resume may change. Writes OUT/{config.json, command.sh, log.jsonl, validation.jsonl,
     last.pt, best.pt}."""
     dist_info = setup_distributed(run.device, batch_size)
-    with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), RESUMABLE,
+    with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), resumable,
                    outputs=outputs, active=dist_info.is_main) as folder:
         if run.threads:
             torch.set_num_threads(run.threads)

@@ -65,7 +65,7 @@ from zole.models import make_trainable
 from zole.pt_format import model_with_weights, read_checkpoint, save_checkpoint
 from zole.evaluation import evaluate, model_predictor
 
-from .engine import all_finite, build_optimizer, cosine_learning_rate, finite_predictions
+from .engine import RESUMABLE, all_finite, build_optimizer, cosine_learning_rate, finite_predictions
 from .launch import RunOptions, RunParts, launch
 from .losses import full_resolution, multiscale_l1_loss
 from .presets import DEFAULT_PRESET, ZOLE_PRESETS
@@ -112,6 +112,9 @@ def cpu_preset(run: ZoleRun) -> ZoleRun:
 # ``write_adapted``), then the report's files (zole_report.train_and_report).
 ADAPTED = "adapted.pt"
 REPORT_FILES = (ADAPTED, "results.md", "results.json", "validation_psnr.png", "comparison.png")
+# What --resume may change: the trainer's schedule and where it runs (engine.RESUMABLE), and
+# --blend, which only mixes the finished run's best.pt with the start into adapted.pt.
+ZOLE_RESUMABLE = RESUMABLE + ("blend",)
 
 
 def presets() -> Dict[str, ZoleRun]:
@@ -131,11 +134,14 @@ def resolve_run(args) -> ZoleRun:
 
 def _check(run: ZoleRun) -> None:
     cfg = run.zole
-    if cfg.mode not in ZOLE_MODES:
-        raise UserError(f"--mode must be one of {', '.join(ZOLE_MODES)}, got {cfg.mode!r}")
-    if cfg.graph_normalization not in GRAPH_NORMALIZATIONS:
-        raise UserError(f"--graph-normalization must be one of {', '.join(GRAPH_NORMALIZATIONS)}, "
-                        f"got {cfg.graph_normalization!r}")
+    for flag, value, choices in (("--mode", cfg.mode, ZOLE_MODES),
+                                 ("--graph-normalization", cfg.graph_normalization, GRAPH_NORMALIZATIONS),
+                                 ("--pseudo-level", cfg.pseudo_level, PSEUDO_LEVELS),
+                                 ("--synthetic-loss", cfg.synthetic_loss, SYNTHETIC_LOSSES),
+                                 ("--lr-policy", cfg.lr_policy, LR_POLICIES),
+                                 ("--batch-mix", cfg.batch_mix, BATCH_MIXES)):
+        if value not in choices:
+            raise UserError(f"{flag} must be one of {', '.join(choices)}, got {value!r}")
     for flag, value, least in (("--iterations", cfg.iterations, 1), ("--batch-size", cfg.batch_size, 1),
                                ("--teacher-every", cfg.teacher_every, 0),
                                ("--val-every", cfg.val_every, 0), ("--threads", run.threads, 0),
@@ -151,14 +157,6 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--zoom must be > 0, got {cfg.zoom}")
     if not (math.isfinite(cfg.solver.lr) and cfg.solver.lr > 0):
         raise UserError(f"--lr must be > 0, got {cfg.solver.lr}")
-    if cfg.pseudo_level not in PSEUDO_LEVELS:
-        raise UserError(f"--pseudo-level must be one of {', '.join(PSEUDO_LEVELS)}, got {cfg.pseudo_level!r}")
-    if cfg.synthetic_loss not in SYNTHETIC_LOSSES:
-        raise UserError(f"--synthetic-loss must be one of {', '.join(SYNTHETIC_LOSSES)}, got {cfg.synthetic_loss!r}")
-    if cfg.lr_policy not in LR_POLICIES:
-        raise UserError(f"--lr-policy must be one of {', '.join(LR_POLICIES)}, got {cfg.lr_policy!r}")
-    if cfg.batch_mix not in BATCH_MIXES:
-        raise UserError(f"--batch-mix must be one of {', '.join(BATCH_MIXES)}, got {cfg.batch_mix!r}")
     if cfg.batch_mix == "fraction":
         try:
             fraction_block(cfg.target_fraction)  # raises unless 0 < F < 1
@@ -584,7 +582,7 @@ def train_zole(run: ZoleRun, argv=None, stop_after: Optional[int] = None, progre
     _check(run)
     model, result = launch(run, run.zole.batch_size, lambda dist_info: _parts(run, dist_info),
                            argv=argv, outputs=REPORT_FILES, stop_after=stop_after,
-                           progress=progress)
+                           progress=progress, resumable=ZOLE_RESUMABLE)
     if not result.stopped_early and int(os.environ.get("RANK", "0")) == 0:
         write_adapted(run)
     return model, result
@@ -610,12 +608,12 @@ def write_adapted(run: ZoleRun) -> str:
     out = os.path.join(run.out, "best.pt")
     if not os.path.isfile(out):
         out = os.path.join(run.out, "last.pt")
-    adapted = load_checkpoint(out)
-    share = run.zole.blend
+    contents = read_checkpoint(out)  # read once: the weights and their metadata
+    weights, share = contents["state_dict"], run.zole.blend
     if share != 1:
-        start = load_checkpoint(run.checkpoint)
-        adapted.load_state_dict(blended_weights(start.state_dict(), adapted.state_dict(), share))
-    metadata = dict(read_checkpoint(out).get("metadata") or {})
+        weights = blended_weights(load_checkpoint(run.checkpoint).state_dict(), weights, share)
+    adapted = model_with_weights(contents["config"], weights, out)
+    metadata = dict(contents.get("metadata") or {})
     metadata.update({"blend": share, "blended_from": os.path.basename(out),
                      "blended_with": run.checkpoint or DEFAULT_CHECKPOINT.name})
     path = os.path.join(run.out, ADAPTED)
@@ -647,7 +645,7 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                     metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close)
 
 
-__all__ = ["ZoleRun", "ADAPTED", "DEFAULT_PRESET", "REPORT_FILES", "blended_weights", "write_adapted", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
+__all__ = ["ZoleRun", "ADAPTED", "ZOLE_RESUMABLE", "DEFAULT_PRESET", "REPORT_FILES", "blended_weights", "write_adapted", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
            "left_right_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
            "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
