@@ -172,6 +172,11 @@ class ZoleConfig:
                 "adapted.pt = (1 - B) x the start model's weights + B x best.pt's (a "
                 "weight-space blend, WiSE-FT: Wortsman et al., CVPR 2022); 1: best.pt's weights "
                 "(the paper); 0 < B <= 1 (not in the paper, docs/RESULTS.md)"})
+    weight_average: float = field(default=0.0, metadata={
+        "help": "validate and keep as best.pt an exponential moving average of the weights, "
+                "avg <- A avg + (1 - A) weights after each iteration, started from the start "
+                "model (Polyak-Ruppert averaging); 0: the trained weights themselves (the "
+                "paper); 0 <= A < 1 (not in the paper, docs/RESULTS.md)"})
     graph: GraphConfig = field(default_factory=GraphConfig)
     solver: AdamConfig = field(default_factory=lambda: AdamConfig(lr=5e-5))
     lr_policy: str = field(default="fixed", metadata={

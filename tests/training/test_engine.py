@@ -13,8 +13,8 @@ from zole.checkpoint import read_checkpoint
 from zole.cli import UserError
 from zole.models import build_model
 from zole.training.engine import (LOCK_FILE, RESUMABLE, RunFolder, Trainer, TrainingDiverged,
-                                  build_optimizer, cosine_learning_rate, recipe_differences,
-                                  rewrite_log)
+                                  WeightAverage, build_optimizer, cosine_learning_rate,
+                                  recipe_differences, rewrite_log)
 from zole.config import AdamConfig
 
 
@@ -178,6 +178,81 @@ def test_resume_cuts_the_logs_back_to_the_checkpoint(tmp_path):
     trainer.run()
     iterations = [json.loads(line)["iteration"] for line in open(tmp_path / "log.jsonl")]
     assert iterations == [1, 2, 3, 4, 5]
+
+
+def test_the_weight_average_follows_its_recursion_and_swaps_in_and_out():
+    model = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        model.weight.fill_(1.0)
+    average = WeightAverage(model, 0.5)
+    expected = torch.ones(1, 2)  # started from the weights it was made with
+    for value in (3.0, 5.0):
+        with torch.no_grad():
+            model.weight.fill_(value)
+        average.update()
+        expected = 0.5 * expected + 0.5 * value
+    assert torch.allclose(average.weights["weight"], expected)  # 1 -> 2 -> 3.5
+    with average.swapped_in():
+        assert torch.allclose(model.weight, torch.full((1, 2), 3.5))
+    assert torch.equal(model.weight, torch.full((1, 2), 5.0))  # the trained weights are back
+    for decay in (0.0, 1.0, float("nan")):
+        with pytest.raises(ValueError, match="decay must be in"):
+            WeightAverage(model, decay)
+
+
+def _weights_seen_by_validation(trainer, model):
+    seen = []
+    trainer.validate = lambda: seen.append(model.conv1.weight.detach().clone()) or {"psnr": -len(seen)}
+    trainer.val_every, trainer.best_key = 2, "psnr"
+    return seen
+
+
+def test_validation_and_best_pt_read_the_weight_average(tmp_path):
+    trainer, model = _trainer(tmp_path, iterations=4, average=0.5)
+    start = model.conv1.weight.detach().clone()
+    seen = _weights_seen_by_validation(trainer, model)
+    trained, expected = [], start.clone()
+    step = trainer.step
+
+    def recording(iteration):
+        if iteration:  # the previous iteration's optimizer step is done
+            trained.append(model.conv1.weight.detach().clone())
+        return step(iteration)
+
+    trainer.step = recording
+    trainer.run()
+    trained.append(model.conv1.weight.detach().clone())
+    averages = []
+    for weight in trained:
+        expected = 0.5 * expected + 0.5 * weight
+        averages.append(expected)
+    assert torch.equal(seen[0], start)  # iteration 0: the average is the start
+    assert torch.allclose(seen[1], averages[1]) and torch.allclose(seen[2], averages[3])
+    assert not torch.allclose(seen[2], trained[3])  # not the trained weights
+    best = read_checkpoint(tmp_path / "best.pt")  # psnr -1 at iteration 0 is the best
+    assert torch.equal(best["state_dict"]["conv1.weight"], start)
+    last = read_checkpoint(tmp_path / "last.pt")
+    assert torch.equal(last["state_dict"]["conv1.weight"], trained[3])  # last.pt: trained
+    assert torch.allclose(last["training_state"]["average"]["weights"]["conv1.weight"], averages[3])
+    assert last["metadata"]["weight_average"] == 0.5
+
+
+def test_a_resumed_run_continues_its_weight_average_exactly(tmp_path):
+    whole, _ = _trainer(tmp_path / "whole", iterations=5, average=0.8)
+    whole.run()
+    parted, _ = _trainer(tmp_path / "parted", iterations=5, average=0.8, checkpoint_every=100)
+    parted.run(stop_after=3)
+    resumed, _ = _trainer(tmp_path / "parted", iterations=5, average=0.8)
+    resumed.resume()
+    resumed.run()
+    a, b = (read_checkpoint(path / "last.pt")["training_state"]["average"]["weights"]
+            for path in (tmp_path / "whole", tmp_path / "parted"))
+    assert all(torch.allclose(a[name], b[name], atol=1e-7) for name in a)
+    plain, _ = _trainer(tmp_path / "plain", iterations=5)
+    plain.run(stop_after=2)
+    averaged, _ = _trainer(tmp_path / "plain", iterations=5, average=0.8)
+    with pytest.raises(UserError, match="holds no weight average"):
+        averaged.resume()
 
 
 def test_recipe_differences_name_the_flags_and_allow_the_schedule():

@@ -161,6 +161,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--synthetic-scale", "0.5"], "--crop 64 64 is larger than the synthetic pairs at --synthetic-scale 0.5 (48 x 64)"),
     (["--blend", "0"], "--blend must be in (0, 1] (1: best.pt's weights), got 0.0"),
     (["--blend", "1.5"], "--blend must be in (0, 1] (1: best.pt's weights), got 1.5"),
+    (["--weight-average", "1"], "--weight-average must be in [0, 1) (0: off), got 1.0"),
+    (["--weight-average", "-0.5"], "--weight-average must be in [0, 1) (0: off), got -0.5"),
 ])
 def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
     out = tmp_path / "out"

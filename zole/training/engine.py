@@ -20,6 +20,7 @@ import os
 import re
 import signal
 import time
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
@@ -424,6 +425,45 @@ class RunFolder:
                 os.unlink(path)
 
 
+class WeightAverage:
+    """An exponential moving average of a model's floating-point weights, started from the
+    weights it has when made: after each optimizer step, avg <- decay avg + (1 - decay) theta
+    (Polyak-Ruppert averaging of the iterates, as in Polyak & Juditsky 1992 and the "mean
+    teacher" of Tarvainen & Valpola 2017). With a small rate the iterates wander around a
+    minimum; their average sits nearer its middle. ``swapped_in()`` puts the averaged weights
+    in the model for a while (validation, best.pt) and the trained ones back afterwards."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not (math.isfinite(decay) and 0 < decay < 1):
+            raise ValueError(f"the weight average's decay must be in (0, 1), got {decay}")
+        self.model, self.decay = model, decay
+        self.weights = {name: value.detach().clone() for name, value in model.state_dict().items()
+                        if value.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self) -> None:
+        live = self.model.state_dict()
+        for name, value in self.weights.items():
+            value.mul_(self.decay).add_(live[name], alpha=1 - self.decay)
+
+    @contextmanager
+    def swapped_in(self):
+        trained = {name: value.detach().clone() for name, value in self.model.state_dict().items()}
+        self.model.load_state_dict({**trained, **self.weights})
+        try:
+            yield self.model
+        finally:
+            self.model.load_state_dict(trained)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "weights": self.weights}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["decay"] != self.decay or state["weights"].keys() != self.weights.keys():
+            raise ValueError("the saved weight average is not this run's")
+        self.weights = {name: value.detach().clone() for name, value in state["weights"].items()}
+
+
 class Trainer:
     """Runs ``step`` for iterations [start, iterations) with checkpoints and validation.
 
@@ -444,8 +484,10 @@ class Trainer:
                  best_key: Optional[str] = None, higher_is_better: bool = True,
                  metadata: Optional[dict] = None, dist_info: Optional[Distributed] = None,
                  checkpoint_every: int = 100, progress: bool = True, description: str = "train",
-                 step_state=None):
+                 step_state=None, average: float = 0.0):
         self.model, self.optimizer, self.step = model, optimizer, step
+        # average: the decay of an exponential moving average of the weights (0: none)
+        self.average = WeightAverage(model, average) if average else None
         # what the step keeps between iterations (state_dict / load_state_dict), saved in
         # last.pt for an exact resume: Algorithm 1's teacher weights
         self.step_state = step_state
@@ -472,6 +514,8 @@ class Trainer:
     def _metadata(self, iteration: int) -> dict:
         meta = dict(self.metadata)
         meta["iterations_done"] = iteration
+        if self.average is not None:
+            meta["weight_average"] = self.average.decay
         if self.best_metric is not None:
             meta["best_" + self.best_key] = self.best_metric
         return meta
@@ -488,6 +532,8 @@ class Trainer:
                  "best_metric": self.best_metric, "history": self.history}
         if self.step_state is not None:
             state["step"] = self.step_state.state_dict()
+        if self.average is not None:
+            state["average"] = self.average.state_dict()
         save_checkpoint(self.last_path, self.model, self._metadata(iteration),
                         extra={"training_state": state})
         self.saved_iteration = iteration
@@ -514,6 +560,10 @@ class Trainer:
         self.history = list(state["history"])
         if self.step_state is not None and "step" in state:
             self.step_state.load_state_dict(state["step"])
+        if self.average is not None:
+            if "average" not in state:
+                raise UserError(f"{self.last_path} holds no weight average to resume it from")
+            self.average.load_state_dict(state["average"])
         if self.dist.is_main:
             for name in ("log.jsonl", "validation.jsonl"):
                 rewrite_log(os.path.join(self.out_dir, name), self.start_iteration)
@@ -528,18 +578,20 @@ class Trainer:
         if self.validate is None:
             return
         if self.dist.is_main:
-            try:
-                metrics = {k: float(v) for k, v in self.validate().items()}
-            except NonFiniteOutput as error:
-                self._diverged(iteration, str(error), {})
-            row = {"iteration": iteration, **metrics}
-            value = metrics.get(self.best_key)
-            better = value is not None and math.isfinite(value) and (
-                self.best_metric is None
-                or (value > self.best_metric if self.higher_is_better else value < self.best_metric))
-            if better:
-                self.best_metric = value
-                self.save_best(iteration)
+            # with a weight average, validation and best.pt read the averaged weights
+            with self.average.swapped_in() if self.average is not None else nullcontext():
+                try:
+                    metrics = {k: float(v) for k, v in self.validate().items()}
+                except NonFiniteOutput as error:
+                    self._diverged(iteration, str(error), {})
+                row = {"iteration": iteration, **metrics}
+                value = metrics.get(self.best_key)
+                better = value is not None and math.isfinite(value) and (
+                    self.best_metric is None
+                    or (value > self.best_metric if self.higher_is_better else value < self.best_metric))
+                if better:
+                    self.best_metric = value
+                    self.save_best(iteration)
             row["best"] = better
             self.history.append(row)
             with open(os.path.join(self.out_dir, "validation.jsonl"), "a") as fh:
@@ -599,6 +651,8 @@ class Trainer:
                 if self.dist.all_sum(0.0 if all_finite(self.model.parameters()) else 1.0):
                     self._diverged(iteration, "the weights (in this iteration's optimizer step)",
                                    losses, bar)
+                if self.average is not None:
+                    self.average.update()
                 iteration += 1
                 row = {"iteration": iteration, "lr": lr,
                        **{k: float(v.detach()) if torch.is_tensor(v) else float(v)

@@ -65,6 +65,8 @@ class RunParts:
     metadata: Dict[str, object]  # "source" and "training"; launch adds the command and recipe
     description: str
     step_state: Optional[object] = None  # the step's own state for last.pt (see Trainer)
+    # the decay of the weight average that validation and best.pt read (0: the trained weights)
+    average: float = 0.0
     # called when the run ends, however it ends: stops the processes that make the batches
     # (BatchStream.close), which would otherwise hang the interpreter's exit after a stop
     close: Optional[Callable[[], None]] = None
@@ -114,7 +116,7 @@ def launch(run: RunOptions, batch_size: int, build: Callable[[Distributed], RunP
                           val_every=parts.val_every, best_key=parts.best_key,
                           higher_is_better=parts.higher_is_better, metadata=metadata,
                           dist_info=dist_info, progress=progress, description=parts.description,
-                          step_state=parts.step_state)
+                          step_state=parts.step_state, average=parts.average)
         folder.begin()
         if dist_info.is_main:
             write_resolved_config(run.out, run, argv)

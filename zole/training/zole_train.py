@@ -168,6 +168,8 @@ def _check(run: ZoleRun) -> None:
             raise UserError(f"{flag} must be > 0, got {value}")
     if not (math.isfinite(cfg.blend) and 0 < cfg.blend <= 1):
         raise UserError(f"--blend must be in (0, 1] (1: best.pt's weights), got {cfg.blend}")
+    if not (math.isfinite(cfg.weight_average) and 0 <= cfg.weight_average < 1):
+        raise UserError(f"--weight-average must be in [0, 1) (0: off), got {cfg.weight_average}")
     if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
         raise UserError(f"--pseudo-check must be >= 0 (0: off), got {cfg.pseudo_check}")
     for size in cfg.crop:
@@ -642,7 +644,8 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
                     cfg.iterations, zole_learning_rate(cfg),
                     validate=lambda: _photometric(evaluate(finite_predictions(model_predictor(model, scale=cfg.test_scale)), val)),
                     val_every=cfg.val_every, best_key="psnr", higher_is_better=True,
-                    metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close)
+                    metadata=metadata, description=cfg.mode, step_state=teacher, close=stream.close,
+                    average=cfg.weight_average)
 
 
 __all__ = ["ZoleRun", "ADAPTED", "ZOLE_RESUMABLE", "DEFAULT_PRESET", "REPORT_FILES", "blended_weights", "write_adapted", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
