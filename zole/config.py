@@ -136,6 +136,11 @@ class ZoleConfig:
                 "agree within this many pixels, elsewhere that pixel has no L1 target; 0: off, "
                 "eq. (1) as published (measured on the embedded phone domain, docs/RESULTS.md: "
                 "it removes most of D's errors but not the run's decline)"})
+    sgbm_disagreement: float = field(default=0.0, metadata={
+        "help": "with --pseudo-level sgbm or sgbm-scale: a target pixel has no L1 target where "
+                "StereoSGBM has a disparity that differs from the mapped D by more than this "
+                "many pixels (the graph term still reads the whole D); 0: off (not in the "
+                "paper, docs/RESULTS.md)"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

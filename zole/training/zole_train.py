@@ -170,6 +170,11 @@ def _check(run: ZoleRun) -> None:
         raise UserError(f"--blend must be in (0, 1] (1: best.pt's weights), got {cfg.blend}")
     if not (math.isfinite(cfg.weight_average) and 0 <= cfg.weight_average < 1):
         raise UserError(f"--weight-average must be in [0, 1) (0: off), got {cfg.weight_average}")
+    if not (math.isfinite(cfg.sgbm_disagreement) and cfg.sgbm_disagreement >= 0):
+        raise UserError(f"--sgbm-disagreement must be >= 0 (0: off), got {cfg.sgbm_disagreement}")
+    if cfg.sgbm_disagreement > 0 and cfg.pseudo_level not in SGBM_LEVELS:
+        raise UserError(f"--sgbm-disagreement needs --pseudo-level {' or '.join(SGBM_LEVELS)} "
+                        f"(got {cfg.pseudo_level})")
     if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
         raise UserError(f"--pseudo-check must be >= 0 (0: off), got {cfg.pseudo_check}")
     for size in cfg.crop:
@@ -435,6 +440,22 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     return fine * factor
 
 
+def sgbm_checked(left: torch.Tensor, right: torch.Tensor, fine: torch.Tensor, threshold: float,
+                 max_disparity: int) -> torch.Tensor:
+    """``fine`` (the mapped D of ``--pseudo-level sgbm``, B x 1 x H x W) with NaN where
+    StereoSGBM (``max_disparity``, its invalid pixels NaN) has a disparity that differs from it
+    by more than ``threshold`` pixels. The matcher has no learnt prior: where it is sure and
+    disagrees grossly, D is most often the wrong one (on 64 of make demo's phone training
+    crops, looked at with their hidden truth afterwards: 5% of the pixels lose their label, and
+    the labels' 3-px error falls from 5.8% to 3.6%, from 20.6% to 13.3% between 16 and 24 px;
+    docs/RESULTS.md, "D against StereoSGBM"). The L1 ignores NaN targets."""
+    sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
+    matched = sgbm(left, right).to(fine.device)
+    has = torch.isfinite(matched) & (matched > 0)
+    wrong = has & ((fine - matched).abs() > threshold)
+    return torch.where(wrong, torch.full_like(fine, float("nan")), fine)
+
+
 def left_right_checked(model, left: torch.Tensor, right: torch.Tensor, fine: torch.Tensor,
                        zoom: float, threshold: float, level: str = "zoomed",
                        max_disparity: int = 64) -> torch.Tensor:
@@ -498,6 +519,9 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
                 fine = left_right_checked(d_weights, left[is_target], right[is_target],
                                           fine, cfg.zoom, cfg.pseudo_check, cfg.pseudo_level,
                                           run.proxy_max_disparity)
+            if cfg.sgbm_disagreement > 0 and diverged is None:
+                fine = sgbm_checked(left[is_target], right[is_target], fine,
+                                    cfg.sgbm_disagreement, run.proxy_max_disparity)
             target[is_target] = fine
         model.train()
         predictions = ddp_model(model.preprocess(left, "left"), model.preprocess(right, "right"))
@@ -650,6 +674,6 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 __all__ = ["ZoleRun", "ADAPTED", "ZOLE_RESUMABLE", "DEFAULT_PRESET", "REPORT_FILES", "blended_weights", "write_adapted", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
-           "left_right_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
+           "left_right_checked", "sgbm_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
            "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
            "SGBM_AGREEMENT_PIXELS", "ZoomTeacher"]
