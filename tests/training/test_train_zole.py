@@ -163,6 +163,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--blend", "1.5"], "--blend must be in (0, 1] (1: best.pt's weights), got 1.5"),
     (["--weight-average", "1"], "--weight-average must be in [0, 1) (0: off), got 1.0"),
     (["--weight-average", "-0.5"], "--weight-average must be in [0, 1) (0: off), got -0.5"),
+    (["--sgbm-disagreement", "-1"], "--sgbm-disagreement must be >= 0 (0: off), got -1.0"),
+    (["--sgbm-disagreement", "3"], "--sgbm-disagreement needs --pseudo-level sgbm or sgbm-scale (got zoomed)"),
 ])
 def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
     out = tmp_path / "out"
@@ -429,6 +431,25 @@ def test_sgbm_pseudo_level_maps_d_onto_the_matchers_disparity(monkeypatch):
     assert (squeezed - truth)[inside].abs().median() > 1.0  # the case tests something
     blank = torch.full_like(left, 128.0)  # SGBM finds nothing on a blank pair: D as it was
     assert torch.equal(zole_train.sgbm_calibrated(blank, blank, squeezed, 16), squeezed)
+
+
+def test_sgbm_check_unlabels_only_where_the_matcher_disagrees_grossly():
+    """--sgbm-disagreement: on a two-plane pair that SGBM matches, a D right on the planes
+    keeps its labels, and a D wrong by 6 px on part of the near plane loses them there only."""
+    left, right, truth = _two_plane_pair()
+    kept = zole_train.sgbm_checked(left, right, truth.clone(), 3.0, 16)
+    inside = (slice(None), slice(None), slice(8, -8), slice(24, -8))  # off SGBM's search border
+    assert not torch.isnan(kept[inside]).any()
+    wrong = truth.clone()
+    wrong[..., 16:32, 80:112] -= 6.0  # the near plane read as far as the background
+    checked = zole_train.sgbm_checked(left, right, wrong, 3.0, 16)
+    region = torch.zeros_like(truth, dtype=torch.bool)
+    region[..., 16:32, 80:112] = True
+    assert torch.isnan(checked[region]).float().mean() > 0.9
+    assert not torch.isnan(checked[inside][~region[inside]]).any()
+    assert torch.equal(checked[~torch.isnan(checked)], wrong[~torch.isnan(checked)])
+    loose = zole_train.sgbm_checked(left, right, wrong, 8.0, 16)  # 6 px is within 8
+    assert not torch.isnan(loose[inside]).any()
 
 
 def test_sgbm_scale_pseudo_level_maps_d_by_a_scale_that_keeps_zero_at_zero(monkeypatch):
@@ -813,6 +834,28 @@ def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_
     assert calls and all(max_disparity == 16 for _, max_disparity, _ in calls)
     assert all(origin == (level == "sgbm-scale") for _, _, origin in calls)
     assert json.loads((out / "config.json").read_text())["zole"]["pseudo_level"] == level
+    losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+              if "loss" in row]
+    assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
+
+
+def test_sgbm_disagreement_checks_the_labels_of_a_run(tiny_checkpoint, tiny_args, tmp_path,
+                                                      monkeypatch):
+    calls = []
+    real = zole_train.sgbm_checked
+
+    def spy(left, right, fine, threshold, max_disparity):
+        checked = real(left, right, fine, threshold, max_disparity)
+        calls.append((threshold, max_disparity, float(torch.isnan(checked).float().mean())))
+        return checked
+
+    monkeypatch.setattr(zole_train, "sgbm_checked", spy)
+    out = tmp_path / "checked"
+    train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--pseudo-level", "sgbm",
+                              "--sgbm-disagreement", "2", "--target-fraction", "0.5",
+                              "--proxy-max-disparity", "16")), argv=["test"], progress=False)
+    assert calls and all(call[:2] == (2.0, 16) for call in calls)
+    assert json.loads((out / "config.json").read_text())["zole"]["sgbm_disagreement"] == 2.0
     losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
               if "loss" in row]
     assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
