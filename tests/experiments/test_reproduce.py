@@ -82,6 +82,11 @@ def test_claims_are_judged_from_the_numbers():
     lines = rep._claims(best, {"a": {"3px": 0.1}, "b": {"3px": 0.2}, "c": {"3px": 0.3}})
     assert "**partly reproduced**" in lines[0]
     assert "**not reproduced**" in lines[1] and "**not reproduced**" in lines[2]
+    assert "best is ZOLE (1.000), pretrained 2.000" in lines[1]
+    best["synthetic"][rep.PRETRAINED]["epe"] = 0.8  # the start itself is best: said so
+    line = rep._claims(best, rising)[1]
+    assert "best is the pretrained model itself (0.800), DispNetC-80 1.500" in line
+    best["synthetic"][rep.PRETRAINED]["epe"] = 2.0
     # DispNetC-80's final weights count on synthetic data; best.pt = start is said
     last = {"target": {"ZOLE (last.pt)": {"psnr": 18.0, "3px": 0.5}},
             "synthetic": {"DispNetC-80 (last.pt)": {"epe": 0.9}}}

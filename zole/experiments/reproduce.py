@@ -295,10 +295,16 @@ def _claims(best: Dict[str, Dict[str, dict]], table3: Dict[str, dict],
     if any(name.startswith("DispNetC-80") for name in networks):
         winner = min(networks, key=lambda name: networks[name]["epe"])
         verdict = "reproduced" if winner.startswith("DispNetC-80") else "not reproduced"
+        synthetic_only = min((name for name in networks if name.startswith("DispNetC-80")),
+                             key=lambda name: networks[name]["epe"])
+        best = (f"best is the pretrained model itself ({cell(networks, winner, 'epe')}), "
+                f"{synthetic_only} {cell(networks, synthetic_only, 'epe')}"
+                if winner == PRETRAINED else
+                f"best is {winner} ({cell(networks, winner, 'epe')}), pretrained "
+                f"{cell(networks, PRETRAINED, 'epe')}")
         lines.append(
             f"- *DispNetC-80 is best on synthetic data* (networks with best.pt or last.pt, "
-            f"synthetic-80 test EPE): **{verdict}**; best is {winner} "
-            f"({cell(networks, winner, 'epe')}), pretrained {cell(networks, PRETRAINED, 'epe')}.")
+            f"synthetic-80 test EPE): **{verdict}**; {best}.")
     if len(table3) >= 3:
         labels = list(table3)
         errors = [table3[label]["3px"] for label in labels]
