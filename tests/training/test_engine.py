@@ -200,17 +200,12 @@ def test_the_weight_average_follows_its_recursion_and_swaps_in_and_out():
             WeightAverage(model, decay)
 
 
-def _weights_seen_by_validation(trainer, model):
-    seen = []
-    trainer.validate = lambda: seen.append(model.conv1.weight.detach().clone()) or {"psnr": -len(seen)}
-    trainer.val_every, trainer.best_key = 2, "psnr"
-    return seen
-
-
 def test_validation_and_best_pt_read_the_weight_average(tmp_path):
     trainer, model = _trainer(tmp_path, iterations=4, average=0.5)
     start = model.conv1.weight.detach().clone()
-    seen = _weights_seen_by_validation(trainer, model)
+    seen = []  # the weights each validation sees; its PSNR falls, so best.pt is iteration 0's
+    trainer.validate = lambda: seen.append(model.conv1.weight.detach().clone()) or {"psnr": -len(seen)}
+    trainer.val_every, trainer.best_key = 2, "psnr"
     trained, expected = [], start.clone()
     step = trainer.step
 

@@ -437,18 +437,19 @@ def test_sgbm_check_unlabels_only_where_the_matcher_disagrees_grossly():
     """--sgbm-disagreement: on a two-plane pair that SGBM matches, a D right on the planes
     keeps its labels, and a D wrong by 6 px on part of the near plane loses them there only."""
     left, right, truth = _two_plane_pair()
-    kept = zole_train.sgbm_checked(left, right, truth.clone(), 3.0, 16)
+    matched = zole_train.sgbm_disparity(left, right, 16)
+    kept = zole_train.sgbm_checked(truth.clone(), matched, 3.0)
     inside = (slice(None), slice(None), slice(8, -8), slice(24, -8))  # off SGBM's search border
     assert not torch.isnan(kept[inside]).any()
     wrong = truth.clone()
     wrong[..., 16:32, 80:112] -= 6.0  # the near plane read as far as the background
-    checked = zole_train.sgbm_checked(left, right, wrong, 3.0, 16)
+    checked = zole_train.sgbm_checked(wrong, matched, 3.0)
     region = torch.zeros_like(truth, dtype=torch.bool)
     region[..., 16:32, 80:112] = True
     assert torch.isnan(checked[region]).float().mean() > 0.9
     assert not torch.isnan(checked[inside][~region[inside]]).any()
     assert torch.equal(checked[~torch.isnan(checked)], wrong[~torch.isnan(checked)])
-    loose = zole_train.sgbm_checked(left, right, wrong, 8.0, 16)  # 6 px is within 8
+    loose = zole_train.sgbm_checked(wrong, matched, 8.0)  # 6 px is within 8
     assert not torch.isnan(loose[inside]).any()
 
 
@@ -529,14 +530,14 @@ def test_a_target_pair_without_a_label_is_left_out_of_both_target_terms(monkeypa
                         lambda current, left, curr, guide, **kw: seen.append(int(current.shape[0]))
                         or current.sum() * 0.0)
     monkeypatch.setattr(zole_train, "pseudo_ground_truth",
-                        lambda model, left, right, zoom, level, md: torch.stack(
+                        lambda model, left, right, zoom, level, md, **kw: torch.stack(
                             [torch.full_like(left[0, :1], 5.0), torch.full_like(left[0, :1], float("nan"))]))
     step = _step_with_two_target_pairs(monkeypatch)
     out = step(0)
     assert seen == [1] and torch.isfinite(out["loss"])
     assert float(out["target_mean_d"]) == pytest.approx(5.0)
     monkeypatch.setattr(zole_train, "pseudo_ground_truth",
-                        lambda model, left, right, zoom, level, md: torch.full_like(left[:, :1], float("nan")))
+                        lambda model, left, right, zoom, level, md, **kw: torch.full_like(left[:, :1], float("nan")))
     out = step(0)
     assert seen == [1] and float(out["graph"]) == 0.0 and "target_mean_d" not in out
     assert torch.isfinite(out["loss"]) and "diverged" not in out
@@ -822,9 +823,9 @@ def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_
     calls = []
     real = zole_train.sgbm_calibrated
 
-    def spy(left, right, disparity, max_disparity, through_origin=False):
+    def spy(left, right, disparity, max_disparity, through_origin=False, matched=None):
         calls.append((tuple(disparity.shape), max_disparity, through_origin))
-        return real(left, right, disparity, max_disparity, through_origin)
+        return real(left, right, disparity, max_disparity, through_origin, matched)
 
     monkeypatch.setattr(zole_train, "sgbm_calibrated", spy)
     out = tmp_path / "sgbm"
@@ -841,20 +842,25 @@ def test_sgbm_pseudo_level_runs_through_the_cli(tiny_checkpoint, tiny_args, tmp_
 
 def test_sgbm_disagreement_checks_the_labels_of_a_run(tiny_checkpoint, tiny_args, tmp_path,
                                                       monkeypatch):
-    calls = []
-    real = zole_train.sgbm_checked
+    calls, matchings = [], []
+    real_check, real_match = zole_train.sgbm_checked, zole_train.sgbm_disparity
 
-    def spy(left, right, fine, threshold, max_disparity):
-        checked = real(left, right, fine, threshold, max_disparity)
-        calls.append((threshold, max_disparity, float(torch.isnan(checked).float().mean())))
-        return checked
+    def matching(left, right, max_disparity):
+        matchings.append(max_disparity)
+        return real_match(left, right, max_disparity)
 
-    monkeypatch.setattr(zole_train, "sgbm_checked", spy)
+    def check(fine, matched, threshold):
+        calls.append((threshold, tuple(matched.shape) == tuple(fine.shape)))
+        return real_check(fine, matched, threshold)
+
+    monkeypatch.setattr(zole_train, "sgbm_checked", check)
+    monkeypatch.setattr(zole_train, "sgbm_disparity", matching)
     out = tmp_path / "checked"
     train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--pseudo-level", "sgbm",
                               "--sgbm-disagreement", "2", "--target-fraction", "0.5",
                               "--proxy-max-disparity", "16")), argv=["test"], progress=False)
-    assert calls and all(call[:2] == (2.0, 16) for call in calls)
+    assert calls and all(call == (2.0, True) for call in calls)
+    assert matchings == [16] * len(calls)  # StereoSGBM once a step: the line and the check share it
     assert json.loads((out / "config.json").read_text())["zole"]["sgbm_disagreement"] == 2.0
     losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
               if "loss" in row]

@@ -295,13 +295,14 @@ def _claims(best: Dict[str, Dict[str, dict]], table3: Dict[str, dict],
     if any(name.startswith("DispNetC-80") for name in networks):
         winner = min(networks, key=lambda name: networks[name]["epe"])
         verdict = "reproduced" if winner.startswith("DispNetC-80") else "not reproduced"
-        synthetic_only = min((name for name in networks if name.startswith("DispNetC-80")),
-                             key=lambda name: networks[name]["epe"])
-        best = (f"best is the pretrained model itself ({cell(networks, winner, 'epe')}), "
-                f"{synthetic_only} {cell(networks, synthetic_only, 'epe')}"
-                if winner == PRETRAINED else
-                f"best is {winner} ({cell(networks, winner, 'epe')}), pretrained "
-                f"{cell(networks, PRETRAINED, 'epe')}")
+        if winner == PRETRAINED:  # name the synthetic-only run it beat instead of itself
+            rival = min((name for name in networks if name.startswith("DispNetC-80")),
+                        key=lambda name: networks[name]["epe"])
+            best = (f"best is the pretrained model itself ({cell(networks, winner, 'epe')}), "
+                    f"{rival} {cell(networks, rival, 'epe')}")
+        else:
+            best = (f"best is {winner} ({cell(networks, winner, 'epe')}), pretrained "
+                    f"{cell(networks, PRETRAINED, 'epe')}")
         lines.append(
             f"- *DispNetC-80 is best on synthetic data* (networks with best.pt or last.pt, "
             f"synthetic-80 test EPE): **{verdict}**; {best}.")

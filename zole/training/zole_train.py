@@ -361,8 +361,15 @@ def l1_line(x: np.ndarray, y: np.ndarray, iterations: int = 20,
     return float(a), float(b)
 
 
+def sgbm_disparity(left: torch.Tensor, right: torch.Tensor, max_disparity: int) -> torch.Tensor:
+    """StereoSGBM's left-view disparity of each pair, B x 1 x H x W on the CPU, NaN where it
+    has none (``baseline_predictor("sgbm")``: left-right check, uniqueness, speckle filter)."""
+    return baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")(left, right)
+
+
 def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor,
-                    max_disparity: int, through_origin: bool = False) -> torch.Tensor:
+                    max_disparity: int, through_origin: bool = False,
+                    matched: Optional[torch.Tensor] = None) -> torch.Tensor:
     """``disparity`` (D, B x 1 x H x W, the left view's, positive) mapped per pair by the line
     a D + b that fits StereoSGBM's disparity of the same pair best in L1 (``l1_line``) on the
     pixels where SGBM has one (``baseline_predictor("sgbm")`` with ``max_disparity``, invalid
@@ -378,10 +385,13 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
     fattens the nearer surface over the background beside it, and reads no disparity below
     0): on make demo's phone training crops its mean error is +0.8 px below 4 px of truth
     (median +0.05), and the fitted intercept lifted D's small disparities by +0.45 px on
-    average where eq. (1) gave -0.16 (docs/RESULTS.md, "The small disparities' over-estimate")."""
-    sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
+    average where eq. (1) gave -0.16 (docs/RESULTS.md, "The small disparities' over-estimate").
+
+    ``matched``: the pairs' ``sgbm_disparity``, when the caller has it already."""
+    if matched is None:
+        matched = sgbm_disparity(left, right, max_disparity)
     mapped = []
-    for d, matched in zip(disparity, sgbm(left, right)[:, 0].numpy()):
+    for d, matched in zip(disparity, matched[:, 0].numpy()):
         has = np.isfinite(matched) & (matched > 0)
         if has.mean() < SGBM_MIN_COVERAGE:
             mapped.append(d)
@@ -397,7 +407,8 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
 
 
 def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: float,
-                        level: str = "zoomed", max_disparity: int = 64) -> torch.Tensor:
+                        level: str = "zoomed", max_disparity: int = 64,
+                        sgbm: Optional[torch.Tensor] = None) -> torch.Tensor:
     """The zoomed pseudo ground truth D of eq. (1), B x 1 x H x W, without gradient.
 
     ``level`` "zoomed": eq. (1) as printed. "unzoomed": each pair's D multiplied by
@@ -422,6 +433,7 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     4.0% to 2.7%, where the photometric level only halves the former (docs/RESULTS.md,
     "D's level from StereoSGBM"). A pair whose line is no level correction comes back all NaN
     (``sgbm_calibrated``): no label. "sgbm-scale": the same with the line through the origin.
+    ``sgbm``: the pairs' ``sgbm_disparity``, when the caller has it already.
     """
     if level not in PSEUDO_LEVELS:
         raise ValueError(f"level must be one of {', '.join(PSEUDO_LEVELS)}, got {level!r}")
@@ -430,7 +442,7 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
         return fine * photometric_level(left, right, fine)
     if level in SGBM_LEVELS:
         return sgbm_calibrated(left, right, fine, max_disparity,
-                               through_origin=level == "sgbm-scale")
+                               through_origin=level == "sgbm-scale", matched=sgbm)
     if level == "zoomed" or zoom == 1:
         return fine
     plain = predict_tensor(model, left, right).mean(dim=(1, 2, 3), keepdim=True)
@@ -440,17 +452,15 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     return fine * factor
 
 
-def sgbm_checked(left: torch.Tensor, right: torch.Tensor, fine: torch.Tensor, threshold: float,
-                 max_disparity: int) -> torch.Tensor:
+def sgbm_checked(fine: torch.Tensor, matched: torch.Tensor, threshold: float) -> torch.Tensor:
     """``fine`` (the mapped D of ``--pseudo-level sgbm``, B x 1 x H x W) with NaN where
-    StereoSGBM (``max_disparity``, its invalid pixels NaN) has a disparity that differs from it
-    by more than ``threshold`` pixels. The matcher has no learnt prior: where it is sure and
+    StereoSGBM's disparity ``matched`` (the same pairs' ``sgbm_disparity``, NaN where it has
+    none) differs from it by more than ``threshold`` pixels. The matcher has no learnt prior: where it is sure and
     disagrees grossly, D is most often the wrong one (on 64 of make demo's phone training
     crops, looked at with their hidden truth afterwards: 5% of the pixels lose their label, and
     the labels' 3-px error falls from 5.8% to 3.6%, from 20.6% to 13.3% between 16 and 24 px;
     docs/RESULTS.md, "D against StereoSGBM"). The L1 ignores NaN targets."""
-    sgbm = baseline_predictor("sgbm", max_disparity=max_disparity, fill="nan")
-    matched = sgbm(left, right).to(fine.device)
+    matched = matched.to(fine.device)
     has = torch.isfinite(matched) & (matched > 0)
     wrong = has & ((fine - matched).abs() > threshold)
     return torch.where(wrong, torch.full_like(fine, float("nan")), fine)
@@ -502,9 +512,13 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
         if cfg.mode == "tonioni" and "proxy" in batch:
             target[is_target] = batch["proxy"].to(device)[is_target]
         elif uses_d and bool(is_target.any()):
+            # StereoSGBM once, for both the SGBM line and the check against it
+            matched = (sgbm_disparity(left[is_target], right[is_target], run.proxy_max_disparity)
+                       if cfg.sgbm_disagreement > 0 else None)
             # Eq. (1), no gradient: the zoomed pseudo ground truth D, from the teacher's weights.
             fine = pseudo_ground_truth(d_weights, left[is_target], right[is_target],
-                                       cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity)
+                                       cfg.zoom, cfg.pseudo_level, run.proxy_max_disparity,
+                                       sgbm=matched)
             # the SGBM levels leave the pairs that SGBM contradicts without a label (all NaN);
             # with every other level a NaN in D is a divergence
             labelled = torch.ones(fine.shape[0], dtype=torch.bool, device=fine.device)
@@ -519,9 +533,8 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
                 fine = left_right_checked(d_weights, left[is_target], right[is_target],
                                           fine, cfg.zoom, cfg.pseudo_check, cfg.pseudo_level,
                                           run.proxy_max_disparity)
-            if cfg.sgbm_disagreement > 0 and diverged is None:
-                fine = sgbm_checked(left[is_target], right[is_target], fine,
-                                    cfg.sgbm_disagreement, run.proxy_max_disparity)
+            if matched is not None and diverged is None:
+                fine = sgbm_checked(fine, matched, cfg.sgbm_disagreement)
             target[is_target] = fine
         model.train()
         predictions = ddp_model(model.preprocess(left, "left"), model.preprocess(right, "right"))
@@ -674,6 +687,6 @@ def _parts(run: ZoleRun, dist_info) -> RunParts:
 
 __all__ = ["ZoleRun", "ADAPTED", "ZOLE_RESUMABLE", "DEFAULT_PRESET", "REPORT_FILES", "blended_weights", "write_adapted", "coarse_synthetic_loss", "cpu_preset", "num_test_pairs", "presets",
            "add_arguments", "resolve_run", "train_zole", "make_step", "pseudo_ground_truth",
-           "left_right_checked", "sgbm_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated",
+           "left_right_checked", "sgbm_checked", "zole_learning_rate", "photometric_level", "PHOTOMETRIC_SCALES", "sgbm_calibrated", "sgbm_disparity",
            "l1_line", "SGBM_MIN_COVERAGE", "SGBM_SLOPES", "SGBM_MIN_AGREEMENT",
            "SGBM_AGREEMENT_PIXELS", "ZoomTeacher"]
