@@ -141,6 +141,13 @@ class ZoleConfig:
                 "StereoSGBM has a disparity that differs from the mapped D by more than this "
                 "many pixels (the graph term still reads the whole D); 0: off (not in the "
                 "paper, docs/RESULTS.md)"})
+    target_texture: float = field(default=0.0, metadata={
+        "help": "texture-weighted target L1: each target pixel's L1 weight in proportion to "
+                "min(1, g / T), g the local mean |d/dx| of the left view's grey (grey levels "
+                "per pixel, 7 x 7), renormalised to a mean of 1 over each crop's labelled "
+                "pixels, so that the target term's total weight stays the same and moves to the "
+                "textured pixels, where D is better than its students in PSNR; T in grey levels; "
+                "0: off (not in the paper, docs/RESULTS.md)"})
     synthetic_weight: float = 1.2
     target_weight: float = 1.0
     batch_mix: str = field(default="fraction", metadata={

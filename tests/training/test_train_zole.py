@@ -165,6 +165,8 @@ def test_dispnetc80_batches_stay_synthetic(tiny_checkpoint, tiny_args, tmp_path)
     (["--weight-average", "-0.5"], "--weight-average must be in [0, 1) (0: off), got -0.5"),
     (["--sgbm-disagreement", "-1"], "--sgbm-disagreement must be >= 0 (0: off), got -1.0"),
     (["--sgbm-disagreement", "3"], "--sgbm-disagreement needs --pseudo-level sgbm or sgbm-scale (got zoomed)"),
+    (["--target-texture", "-1"], "--target-texture must be >= 0 (0: off), got -1.0"),
+    (["--target-texture", "3", "--mode", "dispnetc-80"], "--target-texture weights the L1 to D: it needs --mode zole or zole-s (got dispnetc-80)"),
 ])
 def test_bad_flags_are_refused_before_any_work(tiny_checkpoint, tiny_args, tmp_path, flags, message):
     out = tmp_path / "out"
@@ -862,6 +864,60 @@ def test_sgbm_disagreement_checks_the_labels_of_a_run(tiny_checkpoint, tiny_args
     assert calls and all(call == (2.0, True) for call in calls)
     assert matchings == [16] * len(calls)  # StereoSGBM once a step: the line and the check share it
     assert json.loads((out / "config.json").read_text())["zole"]["sgbm_disagreement"] == 2.0
+    losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
+              if "loss" in row]
+    assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)
+
+
+def test_horizontal_texture_reads_grey_levels_per_pixel_of_horizontal_slope():
+    # a horizontal grey ramp of 5 levels per pixel in every channel: |d/dx| = 5 inside
+    ramp = torch.arange(40, dtype=torch.float32).mul(5.0).expand(1, 3, 30, 40)
+    g = zole_train.horizontal_texture(ramp)
+    assert g.shape == (1, 1, 30, 40)
+    assert torch.allclose(g[..., 4:-4, 4:-4], torch.full((22, 32), 5.0))
+    # a vertical ramp has no horizontal slope
+    assert zole_train.horizontal_texture(ramp.transpose(2, 3)).abs().max() == 0
+
+
+def test_texture_weights_move_the_weight_to_the_textured_pixels():
+    torch.manual_seed(0)
+    left = torch.full((2, 3, 32, 64), 128.0)
+    left[0, :, :, 32:] = torch.rand(32, 32) * 255  # crop 0: flat left half, grain on the right
+    labels = torch.zeros(2, 1, 32, 64)
+    labels[0, :, :4] = float("nan")  # unlabelled rows do not count in the mean
+    w = zole_train.texture_weights(left, labels, threshold=3.0)
+    assert w.shape == (2, 1, 32, 64)
+    labelled = torch.isfinite(labels[0])
+    assert torch.isclose(w[0][labelled].mean(), torch.tensor(1.0), atol=1e-5)
+    assert w[0, 0, :, :24].abs().max() == 0  # flat, beyond the 7 x 7 box's reach of the grain
+    assert torch.allclose(w[0, 0, :, 40:], torch.full((32, 24), w[0, 0, 0, 40].item()))
+    # the grain's 32 columns (and the box's ramp into the flat half) carry all the weight
+    assert 1.6 < w[0, 0, 0, 40] < 2.0
+    assert torch.equal(w[1], torch.ones(1, 32, 64))  # a flat crop keeps weight 1
+
+
+def test_target_texture_weights_the_target_l1_of_a_run(tiny_checkpoint, tiny_args, tmp_path,
+                                                        monkeypatch):
+    seen, thresholds = [], []
+    real_l1, real_weights = zole_train.weighted_l1_loss, zole_train.texture_weights
+
+    def l1(pred, target, weight):
+        seen.append((tuple(weight.shape), tuple(pred.shape)))
+        return real_l1(pred, target, weight)
+
+    def weights(left, labels, threshold):
+        thresholds.append(threshold)
+        return real_weights(left, labels, threshold)
+
+    monkeypatch.setattr(zole_train, "weighted_l1_loss", l1)
+    monkeypatch.setattr(zole_train, "texture_weights", weights)
+    out = tmp_path / "textured"
+    train_zole(_run(tiny_args(tiny_checkpoint, out, "--iterations", "3", "--target-texture", "3",
+                              "--target-fraction", "0.5")), argv=["test"], progress=False)
+    assert thresholds and all(t == 3.0 for t in thresholds)
+    # a batch with target crops gets per-pixel weights, one with none the per-pair ones
+    assert sum(w == p for w, p in seen) == len(thresholds)
+    assert json.loads((out / "config.json").read_text())["zole"]["target_texture"] == 3.0
     losses = [row["loss"] for row in map(json.loads, (out / "log.jsonl").read_text().splitlines())
               if "loss" in row]
     assert len(losses) == 3 and all(math.isfinite(loss) for loss in losses)

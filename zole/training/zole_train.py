@@ -48,6 +48,7 @@ from typing import Dict, Optional, Tuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from layers import graph_laplacian_loss, weighted_l1_loss
 from zole.baselines.ad_census import left_right_consistency
@@ -175,6 +176,11 @@ def _check(run: ZoleRun) -> None:
     if cfg.sgbm_disagreement > 0 and cfg.pseudo_level not in SGBM_LEVELS:
         raise UserError(f"--sgbm-disagreement needs --pseudo-level {' or '.join(SGBM_LEVELS)} "
                         f"(got {cfg.pseudo_level})")
+    if not (math.isfinite(cfg.target_texture) and cfg.target_texture >= 0):
+        raise UserError(f"--target-texture must be >= 0 (0: off), got {cfg.target_texture}")
+    if cfg.target_texture > 0 and cfg.mode not in ("zole", "zole-s"):
+        raise UserError(f"--target-texture weights the L1 to D: it needs --mode zole or zole-s "
+                        f"(got {cfg.mode})")
     if not (math.isfinite(cfg.pseudo_check) and cfg.pseudo_check >= 0):
         raise UserError(f"--pseudo-check must be >= 0 (0: off), got {cfg.pseudo_check}")
     for size in cfg.crop:
@@ -452,6 +458,36 @@ def pseudo_ground_truth(model, left: torch.Tensor, right: torch.Tensor, zoom: fl
     return fine * factor
 
 
+def horizontal_texture(left: torch.Tensor) -> torch.Tensor:
+    """g, B x 1 x H x W: the local mean (7 x 7 box) of |d/dx| of each left view's grey (BGR
+    0..255 in, Sobel / 8: grey levels per pixel), the horizontal structure a matcher finds its
+    match by; the borders are replicated."""
+    blue, green, red = left[:, 0:1], left[:, 1:2], left[:, 2:3]
+    grey = 0.114 * blue + 0.587 * green + 0.299 * red
+    sobel = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]],
+                         dtype=grey.dtype, device=grey.device).reshape(1, 1, 3, 3) / 8.0
+    slope = F.conv2d(F.pad(grey, (1, 1, 1, 1), mode="replicate"), sobel).abs()
+    return F.avg_pool2d(F.pad(slope, (3, 3, 3, 3), mode="replicate"), 7, stride=1)
+
+
+def texture_weights(left: torch.Tensor, labels: torch.Tensor, threshold: float) -> torch.Tensor:
+    """``--target-texture``'s per-pixel L1 weights of target crops (B x 1 x H x W): min(1, g / T)
+    (g ``horizontal_texture``, T = ``threshold`` grey levels), divided by its mean over each
+    crop's labelled pixels (finite ``labels``), so that each crop's L1 keeps its total weight
+    and moves it to its textured pixels. Why (docs/RESULTS.md, "The teacher against its
+    students"): on the phone test split the labels D beat the students' PSNR on the textured
+    pixels (8-16 grey levels: +0.27 against +0.14 dB over the start) and not on the flat ones,
+    where the students are the better. A crop with no texture on its labels keeps weight 1."""
+    share = (horizontal_texture(left) / threshold).clamp(max=1.0)
+    labelled = torch.isfinite(labels)
+    count = labelled.flatten(1).sum(dim=1).clamp(min=1).to(share.dtype)
+    mean = torch.where(labelled, share, torch.zeros_like(share)).flatten(1).sum(dim=1) / count
+    flat = mean <= 1e-6
+    mean = torch.where(flat, torch.ones_like(mean), mean).reshape(-1, 1, 1, 1)
+    share = torch.where(flat.reshape(-1, 1, 1, 1), torch.ones_like(share), share)
+    return share / mean
+
+
 def sgbm_checked(fine: torch.Tensor, matched: torch.Tensor, threshold: float) -> torch.Tensor:
     """``fine`` (the mapped D of ``--pseudo-level sgbm``, B x 1 x H x W) with NaN where
     StereoSGBM's disparity ``matched`` (the same pairs' ``sgbm_disparity``, NaN where it has
@@ -547,6 +583,10 @@ def make_step(run: ZoleRun, model, ddp_model, stream: BatchStream, dist_info,
             return {"loss": pred.sum() * float("nan"), "diverged": diverged or "a value on another process"}
         weight = torch.where(is_target, torch.full_like(is_target, cfg.target_weight, dtype=pred.dtype),
                              torch.full_like(is_target, cfg.synthetic_weight, dtype=pred.dtype))
+        if cfg.target_texture > 0 and bool(is_target.any()):
+            weight = weight.reshape(-1, 1, 1, 1).expand_as(pred).clone()
+            weight[is_target] = weight[is_target] * texture_weights(
+                left[is_target], target[is_target], cfg.target_texture)
         l1 = weighted_l1_loss(pred, target, weight)
         valid = float(torch.isfinite(target).sum())
         loss = l1 * _share(dist_info, valid)
