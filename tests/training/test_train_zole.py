@@ -892,8 +892,9 @@ def test_texture_weights_move_the_weight_to_the_textured_pixels():
     assert torch.isclose(w[0][labelled].mean(), torch.tensor(1.0), atol=1e-5)
     assert w[0, 0, :, :24].abs().max() == 0  # flat, beyond the 7 x 7 box's reach of the grain
     assert torch.allclose(w[0, 0, :, 40:], torch.full((32, 24), w[0, 0, 0, 40].item()))
-    # the grain's 32 columns (and the box's ramp into the flat half) carry all the weight
-    assert 1.6 < w[0, 0, 0, 40] < 2.0
+    # the grain's 32 of the 64 columns carry the weight, with a few more where the 7 x 7 box
+    # reaches into the flat half: 64 / 40 < w <= 64 / 32
+    assert 1.6 < w[0, 0, 0, 40] <= 2.0
     assert torch.equal(w[1], torch.ones(1, 32, 64))  # a flat crop keeps weight 1
 
 

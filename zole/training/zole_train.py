@@ -397,12 +397,12 @@ def sgbm_calibrated(left: torch.Tensor, right: torch.Tensor, disparity: torch.Te
     if matched is None:
         matched = sgbm_disparity(left, right, max_disparity)
     mapped = []
-    for d, matched in zip(disparity, matched[:, 0].numpy()):
-        has = np.isfinite(matched) & (matched > 0)
+    for d, sgbm in zip(disparity, matched[:, 0].numpy()):
+        has = np.isfinite(sgbm) & (sgbm > 0)
         if has.mean() < SGBM_MIN_COVERAGE:
             mapped.append(d)
             continue
-        x, y = d[0].detach().cpu().numpy()[has], matched[has]
+        x, y = d[0].detach().cpu().numpy()[has], sgbm[has]
         a, b = l1_line(x, y, through_origin=through_origin)
         agreement = float((np.abs(a * x + b - y) <= SGBM_AGREEMENT_PIXELS).mean())
         if SGBM_SLOPES[0] <= a <= SGBM_SLOPES[1] and agreement >= SGBM_MIN_AGREEMENT:
@@ -479,13 +479,10 @@ def texture_weights(left: torch.Tensor, labels: torch.Tensor, threshold: float) 
     pixels (8-16 grey levels: +0.27 against +0.14 dB over the start) and not on the flat ones,
     where the students are the better. A crop with no texture on its labels keeps weight 1."""
     share = (horizontal_texture(left) / threshold).clamp(max=1.0)
-    labelled = torch.isfinite(labels)
-    count = labelled.flatten(1).sum(dim=1).clamp(min=1).to(share.dtype)
-    mean = torch.where(labelled, share, torch.zeros_like(share)).flatten(1).sum(dim=1) / count
-    flat = mean <= 1e-6
-    mean = torch.where(flat, torch.ones_like(mean), mean).reshape(-1, 1, 1, 1)
-    share = torch.where(flat.reshape(-1, 1, 1, 1), torch.ones_like(share), share)
-    return share / mean
+    labelled = torch.isfinite(labels).flatten(1)
+    mean = ((share.flatten(1) * labelled).sum(dim=1)
+            / labelled.sum(dim=1).clamp(min=1)).reshape(-1, 1, 1, 1)
+    return torch.where(mean > 1e-6, share / mean.clamp(min=1e-6), torch.ones_like(share))
 
 
 def sgbm_checked(fine: torch.Tensor, matched: torch.Tensor, threshold: float) -> torch.Tensor:
