@@ -82,14 +82,16 @@ ZOLE_PRESETS = {
 # +4.3%; docs/RESULTS.md, "Twice the paper's target share, with the blend"). The cpu and paper
 # presets keep the paper's 0.19.
 #
-# And the target L1 weighted towards the textured pixels (--target-texture 3): on the phone test
+# And the target L1 weighted towards the textured pixels (--target-texture 6): on the phone test
 # split the labels D beat their students in PSNR on the textured pixels and not on the flat
 # ones, where the students are the better; each crop's L1 keeps its weight and moves it there.
-# Adopted by a rule written before its runs, in two stages, batch seeds 0-2 and 3-5 (adapted.pt:
-# docs/RESULTS.md, "The teacher against its students").
+# T = 3 was adopted by a rule written before its runs, in two stages, batch seeds 0-2 and 3-5,
+# and T = 6 (the 8 grey-level band edge, where D's lead was largest, times 3/4) then beat T = 3
+# by a second such rule on the same seeds (adapted.pt: docs/RESULTS.md, "The teacher against
+# its students").
 DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
                 "lr": 2.5e-5, "synthetic_scale": 4 / 3, "num_val": 96, "val_every": 120,
-                "blend": 0.7, "target_fraction": 0.38, "target_texture": 3.0}
+                "blend": 0.7, "target_fraction": 0.38, "target_texture": 6.0}
 # make demo's run length. With DEMO_CHANGES and batch seeds 0-2, run on to 600 iterations,
 # validation picked iterations 600, 480 and 180: beyond 360 in two seeds, the rule fixed before
 # those runs for taking 600 (docs/RESULTS.md, "Half the learning rate"). tools/reproduce.py's
