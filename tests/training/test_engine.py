@@ -263,6 +263,14 @@ def test_recipe_differences_name_the_flags_and_allow_the_schedule():
     changed["new_field"] = 3  # a setting the run did not record: not compared
     assert recipe_differences(saved, changed, RESUMABLE) == [
         "--batch-size 4 (the run) vs 8 (now)", "--lr 0.0004 (the run) vs 0.001 (now)"]
+    # with the run type's defaults, a setting the run did not record is what it ran with: its
+    # default (a new field's default keeps the behaviour from before it)
+    defaults = {"recipe": {"batch_size": 4}, "new_field": 0, "width": 1.0}
+    assert recipe_differences(saved, changed, RESUMABLE, defaults) == [
+        "--batch-size 4 (the run) vs 8 (now)", "--lr 0.0004 (the run) vs 0.001 (now)",
+        "--new-field 0 (the run) vs 3 (now)"]
+    changed["new_field"] = 0  # asked at its default: the run did that
+    assert recipe_differences(saved, changed, RESUMABLE, defaults)[2:] == []
 
 
 def test_the_cosine_schedule_starts_at_the_rate_halves_midway_and_ends_at_zero():

@@ -720,6 +720,12 @@ def test_resume_is_exact_and_refuses_other_settings(tiny_checkpoint, tiny_args, 
                        "may change only --iterations, --val-every, --threads, --workers, --device, --blend;"):
         assert difference in message, difference
     assert _digest(split_dir) == before  # refused runs change nothing, config.json included
+    # a run from before a setting existed ran at its default: a resume may ask the default only
+    contents = torch.load(split_dir / "last.pt", weights_only=True)
+    del contents["metadata"]["recipe"]["zole"]["target_texture"]
+    torch.save(contents, split_dir / "last.pt")
+    with pytest.raises(UserError, match=r"--target-texture 0.0 \(the run\) vs 3.0 \(now\)"):
+        train_zole(again("--resume", "--target-texture", "3"), argv=["test"], progress=False)
     _, second = train_zole(again("--resume", "--val-every", "3"), argv=["test"], progress=False)
     assert second.iteration == 4
     a, b = _weights(tmp_path / "straight" / "last.pt"), _weights(split_dir / "last.pt")

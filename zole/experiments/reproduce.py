@@ -195,8 +195,9 @@ class Interrupted(Exception):
 
 # What a finished or interrupted run in OUT/runs/MODE may differ in from the run asked for and
 # still be reused: where it ran, and --blend, which mixes the finished run's best.pt with the
-# start afterwards. Settings the run did not record (fields added since) are not compared
-# (``recipe_differences``, as --resume does).
+# start afterwards. A setting the run did not record (a field added since) counts as its
+# default, what the run ran with (``recipe_differences``, as --resume does): a run from before
+# a preset took up a new setting is trained again.
 REUSABLE = ("resume", "overwrite", "out", "threads", "workers", "device", "blend")
 
 
@@ -207,7 +208,8 @@ def train_mode(run: ZoleRun, progress: bool = True) -> List[dict]:
     if os.path.isfile(last):
         contents = read_checkpoint(last)
         recipe = (contents.get("metadata") or {}).get("recipe")
-        if recipe is None or recipe_differences(recipe, to_jsonable(run), REUSABLE):
+        if recipe is None or recipe_differences(recipe, to_jsonable(run), REUSABLE,
+                                                defaults=to_jsonable(type(run)())):
             raise UserError(f"{run.out} holds a run with other settings; remove it or choose "
                             f"another --out")
         state = contents["training_state"]

@@ -209,14 +209,19 @@ def _leaf_settings(recipe: dict) -> Dict[str, object]:
     return out
 
 
-def recipe_differences(saved: dict, new: dict, resumable: Iterable[str] = RESUMABLE) -> List[str]:
+def recipe_differences(saved: dict, new: dict, resumable: Iterable[str] = RESUMABLE,
+                       defaults: Optional[dict] = None) -> List[str]:
     """``--flag A (the run) vs B (now)`` for each setting outside ``resumable`` in which the
-    new resolved config differs from the run's; settings the run did not record (a field
-    added since) are not compared."""
+    new resolved config differs from the run's. A setting the run did not record (a field
+    added since) counts as ``defaults``' value, the resolved config of the same run type at
+    its defaults: a new field's default keeps the behaviour from before it, so that is what
+    the run ran with. Without ``defaults`` such settings are not compared."""
     def shown(value):
         return " ".join(map(str, value)) if isinstance(value, list) else str(value)
 
     old, now, allowed = _leaf_settings(saved), _leaf_settings(new), set(resumable)
+    if defaults is not None:
+        old = {**{k: v for k, v in _leaf_settings(defaults).items() if k in now}, **old}
     return [f"{_flag(key)} {shown(old[key])} (the run) vs {shown(value)} (now)"
             for key, value in now.items() if key not in allowed and key in old and old[key] != value]
 
@@ -268,7 +273,8 @@ class RunFolder:
       run that cannot start leaves the old one as it was;
     - --resume without OUT/last.pt, or with settings (``recipe``, the resolved config) that
       differ from the run's (the recipe last.pt recorded, else OUT/config.json) in anything
-      but ``resumable``.
+      but ``resumable`` (``defaults``: the run type's config at its defaults, what a setting
+      the run did not record is taken to be; ``recipe_differences``).
 
     Leaving removes the lock, and OUT where this run created it and left nothing in it.
     With ``active`` False (the ranks other than 0) it does nothing.
@@ -276,9 +282,11 @@ class RunFolder:
 
     def __init__(self, path, resume: bool = False, overwrite: bool = False,
                  recipe: Optional[dict] = None, resumable: Sequence[str] = RESUMABLE,
-                 outputs: Sequence[str] = (), active: bool = True):
+                 outputs: Sequence[str] = (), active: bool = True,
+                 defaults: Optional[dict] = None):
         self.path = os.fspath(path)
         self.resume, self.overwrite, self.recipe = resume, overwrite, recipe
+        self.defaults = defaults
         self.resumable, self.files, self.active = tuple(resumable), RUN_FILES + tuple(outputs), active
         self._created = self._locked = False
         if resume and overwrite:
@@ -403,7 +411,7 @@ class RunFolder:
         saved = self._saved_recipe(contents) if self.recipe is not None else None
         if saved is None:
             return
-        differences = recipe_differences(saved, self.recipe, self.resumable)
+        differences = recipe_differences(saved, self.recipe, self.resumable, self.defaults)
         if not differences:
             return
         present = _leaf_settings(self.recipe)

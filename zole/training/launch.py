@@ -103,7 +103,8 @@ def launch(run: RunOptions, batch_size: int, build: Callable[[Distributed], RunP
     last.pt, best.pt}."""
     dist_info = setup_distributed(run.device, batch_size)
     with RunFolder(run.out, run.resume, run.overwrite, to_jsonable(run), resumable,
-                   outputs=outputs, active=dist_info.is_main) as folder:
+                   outputs=outputs, active=dist_info.is_main,
+                   defaults=to_jsonable(type(run)())) as folder:
         if run.threads:
             torch.set_num_threads(run.threads)
         torch.manual_seed(run.seed)
