@@ -21,7 +21,8 @@ $(STAMP): requirements.txt setup.py zole/commands.py
 # crop's D mapped to StereoSGBM's level and spread, the target and synthetic pairs resized to
 # the scale at which validation and testing feed the network (320 -> 427), lr 2.5e-5, and
 # validation on 96 pairs every 120 iterations, 38% target pairs per batch (the paper: 19%),
-# the target L1 weighted towards textured pixels (--target-texture 6);
+# the target L1 weighted towards textured pixels (--target-texture 6),
+# no L1 label where StereoSGBM and D differ by more than 3 px (--sgbm-disagreement 3);
 # the model it exports, runs/zole/adapted.pt, is
 # best.pt blended with the start (0.3 x the start's weights + 0.7 x best.pt's). `make demo
 # DEMO_PRESET=cpu` runs Algorithm 1 as published (360 iterations; its adapted.pt is best.pt).

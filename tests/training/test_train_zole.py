@@ -77,6 +77,7 @@ def test_the_preset_is_cpu_unless_paper_is_asked_for():
     assert demo.zole.blend == 0.7 and cpu_preset(ZoleRun()).zole.blend == 1  # the paper: best.pt
     assert demo.zole.target_fraction == 0.38 and cpu_preset(ZoleRun()).zole.target_fraction == pytest.approx(0.19, abs=0.002)
     assert demo.zole.target_texture == 6.0 and cpu_preset(ZoleRun()).zole.target_texture == 0
+    assert demo.zole.sgbm_disagreement == 3.0 and cpu_preset(ZoleRun()).zole.sgbm_disagreement == 0
     assert zole_train.num_test_pairs(dataclasses.replace(demo, num_test=None)) == 96  # --num-val's
     paper = _run(["--preset", "paper", "--seed", "1"])
     assert paper.preset == "paper" and paper == dataclasses.replace(ZoleRun(), seed=1)

@@ -89,9 +89,15 @@ ZOLE_PRESETS = {
 # and T = 6 (the 8 grey-level band edge, where D's lead was largest, times 3/4) then beat T = 3
 # by a second such rule on the same seeds (adapted.pt: docs/RESULTS.md, "The teacher against
 # its students").
+#
+# And no L1 label where StereoSGBM and D differ by more than 3 px (--sgbm-disagreement 3): with
+# the texture weighting it beat the demo on batch seeds 0-2 and then 3-5 by a rule written
+# before its runs (adapted.pt over seeds 0-5: phone 8.32% against 8.40%, +0.479 against +0.451
+# dB, source +3.58% against +3.54%; docs/RESULTS.md, "No label where StereoSGBM disagrees").
 DEMO_CHANGES = {"pseudo_level": "sgbm", "target_scale": 4 / 3, "proxy_max_disparity": 48,
                 "lr": 2.5e-5, "synthetic_scale": 4 / 3, "num_val": 96, "val_every": 120,
-                "blend": 0.7, "target_fraction": 0.38, "target_texture": 6.0}
+                "blend": 0.7, "target_fraction": 0.38, "target_texture": 6.0,
+                "sgbm_disagreement": 3.0}
 # make demo's run length. With DEMO_CHANGES and batch seeds 0-2, run on to 600 iterations,
 # validation picked iterations 600, 480 and 180: beyond 360 in two seeds, the rule fixed before
 # those runs for taking 600 (docs/RESULTS.md, "Half the learning rate"). tools/reproduce.py's
