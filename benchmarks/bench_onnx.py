@@ -5,8 +5,10 @@ Rows (``--sizes``, default 768 and 1024; CPU time, medians of ``--repeats`` inte
 after a warm-up, every ratio taken between calls of the same run):
 
 - int8 QDQ (``zole.onnx.quantize``, the default recipe) against float32 onnxruntime, both the
-  deploy export of ``--checkpoint`` (default: the shipped model);
-- the EPE change of int8 (``zole.onnx.quantize.int8_accuracy``, as ``tools/evaluate.py
+  deploy export of ``--checkpoint`` (default: the shipped model), and beside it the same
+  ranges with every layer int8 but predict_flow1 (``tools/export_onnx.py --float-layers
+  none``);
+- the EPE change of int8 (both) (``zole.onnx.quantize.int8_accuracy``, as ``tools/evaluate.py
   --model`` measures it) on the target test split (phone), the source test split (synthetic)
   and, with ``--real-pairs DIR``, a folder of real pairs (``--dataset folder``);
 - onnxruntime float32 against PyTorch eager (``zole.inference.predict``) for a random-weight
@@ -178,23 +180,29 @@ def _pair(rng, size):
 
 def int8_rows(args, folder, rng) -> List[str]:
     """int8 against float32 onnxruntime (and the EPE change) for the checkpoint."""
-    from zole.onnx.quantize import DEFAULT_CALIBRATION_PAIRS, int8_accuracy, quantize_int8
+    from zole.onnx.quantize import (DEFAULT_CALIBRATION, calibrate, calibration_reader,
+                                    int8_accuracy, quantize_with_ranges)
     model = load_checkpoint(args.checkpoint)
     label = f"{model.arch} width {model.width:g} ({Path(args.checkpoint or 'shipped').name})"
     float_model = export_onnx(model, Path(folder) / "float.onnx")
     folded = export_onnx(model, Path(folder) / "folded.onnx", fold_weights=True)
-    int8_model = quantize_int8(folded, Path(folder) / "int8.onnx",
-                               calibration_pairs=DEFAULT_CALIBRATION_PAIRS)
+    # the recipe (quantize_int8's) and, from the same ranges, every layer int8 but
+    # predict_flow1 (tools/export_onnx.py --float-layers none)
+    ranges = calibrate(folded, DEFAULT_CALIBRATION, reader=calibration_reader())
+    int8_model = quantize_with_ranges(folded, Path(folder) / "int8.onnx", ranges)
+    every_int8 = quantize_with_ranges(folded, Path(folder) / "int8_all.onnx", ranges, ())
     rows, profiles = [], []
-    speedups = []
+    speedups, every_speedups = [], []
     for size in args.sizes:
         left, right = _pair(rng, size)
         sessions = {"float32": StereoSession(float_model, threads=1),
-                    "int8": StereoSession(int8_model, threads=1)}
+                    "int8": StereoSession(int8_model, threads=1),
+                    "every": StereoSession(every_int8, threads=1)}
         _, cpu = interleaved({name: (lambda session=session: session.run(left, right))
                               for name, session in sessions.items()}, args.repeats)
         speedups.append(f"{cpu['float32'] / cpu['int8']:.2f}x ({cpu['float32']:.3f} s / "
                         f"{cpu['int8']:.3f} s)")
+        every_speedups.append(f"{cpu['float32'] / cpu['every']:.2f}x ({cpu['every']:.3f} s)")
         if args.profile:
             for name, path in (("int8", int8_model), ("float32", float_model)):
                 profiles += ["", f"#### {name}, {label}, {size}x{size}, 1 thread", ""]
@@ -202,19 +210,23 @@ def int8_rows(args, folder, rng) -> List[str]:
     sizes = " / ".join(f"{size}²" for size in args.sizes)
     rows.append(f"| int8 QDQ vs float32 onnxruntime, {label}, {sizes} | "
                 f"{' / '.join(speedups)} faster | >= 2.0x |")
+    rows.append(f"| the same, every layer int8 but predict_flow1 (`--float-layers none`), {sizes} "
+                f"| {' / '.join(every_speedups)} faster | >= 2.0x |")
     if not args.skip_accuracy:
         splits = [("target test split (phone test)", "phone", "test", None),
                   ("source test split (synthetic test)", "synthetic", "test", None)]
         if args.real_pairs:
             splits.append((f"real pairs ({args.real_pairs})", "folder", "test", args.real_pairs))
         for title, kind, split, root in splits:
-            result = int8_accuracy({"float32": float_model, "int8": int8_model}, kind, split,
-                                   root, args.eval_pairs)
+            result = int8_accuracy({"float32": float_model, "int8": int8_model,
+                                    "every": every_int8}, kind, split, root, args.eval_pairs)
             before, after = result["float32"]["epe"], result["int8"]["epe"]
+            every = result["every"]["epe"]
             pairs = int(result["int8"]["pairs"])
             goal = "<= 0.1 px" if kind == "phone" else "- (measured)"
             rows.append(f"| EPE change of int8, {title}, {pairs} pairs | {after - before:+.3f} px"
-                        f" ({before:.3f} -> {after:.3f}) | {goal} |")
+                        f" ({before:.3f} -> {after:.3f}; every layer int8: {every - before:+.3f}"
+                        f" px) | {goal} |")
     return rows, profiles
 
 

@@ -8,7 +8,7 @@ Default: the whole deploy pipeline (inputs ``left``, ``right``: uint8 N x H x W 
 size; output ``disparity``: float32 N x H x W, positive, at the input size; see
 ``zole.onnx_runtime``). ``--raw``: the bare network. ``--quantize int8``: static QDQ int8 for
 phones (convolutions and correlation), calibrated by the recipe of ``zole.onnx.quantize``
-(99.9th-percentile ranges; docs/int8.md) on ``--calibration-dir``, a folder of your own camera's
+(99.999th-percentile ranges, chosen by measurement; docs/int8.md) on ``--calibration-dir``, a folder of your own camera's
 pairs (``left/`` + ``right/``, or ``NAME_L`` / ``NAME_R``) at the size the model will run at,
 or else on PhoneStereo("train") pairs (at ``--height`` x ``--width`` when given): the int8 ranges of the flow-carrying layers follow the
 disparities, so a model calibrated on small disparities clips larger ones. All logic is in
@@ -22,7 +22,7 @@ import os
 from zole.checkpoint import DEFAULT_CHECKPOINT, QUANTIZATIONS, export_checkpoint
 from zole.cli import UserError, check_writable_output, refuse_overwriting_inputs, run_cli
 from zole.io import MIN_INPUT_SIZE
-from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET
+from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS, DEFAULT_OPSET
 
 
 def main(argv) -> int:
@@ -51,6 +51,12 @@ def main(argv) -> int:
                         help="calibrate int8 on this folder of your own pairs (left/ + right/, "
                              "or NAME_L / NAME_R images), at the size the model will run at "
                              "(default: PhoneStereo('train') pairs)")
+    parser.add_argument("--float-layers", nargs="*", default=None, metavar="LAYER",
+                        help="int8: the layers (Caffe names) kept float32 besides "
+                             "predict_flow1 (default: the recipe's, "
+                             f"{' '.join(DEFAULT_FLOAT_LAYERS)}); none, or the flag alone: "
+                             "every other layer int8, some 5%% faster, +0.03 px on the phone "
+                             "test split and more lost on wide disparities (docs/int8.md)")
     args = parser.parse_args(argv)
     if (args.height is None) != (args.width is None):
         raise UserError("give both --height and --width for a static-shape export, or neither")
@@ -65,13 +71,20 @@ def main(argv) -> int:
             raise UserError("--calibration-dir calibrates an int8 export; add --quantize int8")
         if not os.path.isdir(args.calibration_dir):
             raise UserError(f"--calibration-dir {args.calibration_dir}: no such folder")
+    float_layers = args.float_layers
+    if float_layers is not None:
+        if args.quantize is None:
+            raise UserError("--float-layers chooses what an int8 export keeps float32; add "
+                            "--quantize int8")
+        float_layers = [] if float_layers in ([], ["none"]) else float_layers
     check_writable_output(args.output, "--output")
     refuse_overwriting_inputs([("--output", args.output)], [("--checkpoint", args.checkpoint)])
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     written = export_checkpoint(args.output, args.checkpoint, raw=args.raw, opset=args.opset,
                                 size=size, quantize=args.quantize,
                                 calibration_pairs=args.calibration_pairs,
-                                calibration_dir=args.calibration_dir)
+                                calibration_dir=args.calibration_dir,
+                                float_layers=float_layers)
     print(f"wrote {written}")
     return 0
 

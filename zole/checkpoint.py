@@ -219,14 +219,18 @@ def load_checkpoint(path=None, map_location="cpu",
 
 def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optional[int] = None,
                       size: Optional[Tuple[int, int]] = None, quantize: Optional[str] = None,
-                      calibration_pairs: Optional[int] = None, calibration_dir=None) -> Path:
+                      calibration_pairs: Optional[int] = None, calibration_dir=None,
+                      float_layers: Optional[Sequence[str]] = None) -> Path:
     """``tools/export_onnx.py``: the checkpoint (default ``DEFAULT_CHECKPOINT``, any format of
     ``FORMATS``) exported to ``output`` by ``zole.onnx.export.export_onnx`` (``opset`` None:
     its ``DEFAULT_OPSET``); ``quantize="int8"`` adds static QDQ quantisation calibrated on the
     first ``calibration_pairs`` pairs (None: ``DEFAULT_CALIBRATION_PAIRS``) of the folder
     ``calibration_dir`` (``zole.data.PhoneFolder`` layouts), or of PhoneStereo("train") when
     it is None, rendered at ``size`` for a static-shape export (the int8 ranges of the
-    flow-carrying layers follow the disparities, which grow with the image: docs/int8.md)."""
+    flow-carrying layers follow the disparities, which grow with the image: docs/int8.md).
+    ``float_layers``: the layers kept float32 besides predict_flow1 (None: the recipe's
+    ``DEFAULT_FLOAT_LAYERS``; empty: every other layer int8, a few percent faster for some
+    accuracy on wide disparities: docs/int8.md)."""
     from zole.onnx.export import (DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET, QUANTIZATION_NONE,
                                   export_onnx)
 
@@ -235,6 +239,9 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optiona
         raise ValueError(f"{output}: the output of an ONNX export must end in .onnx")
     if quantize not in (None, QUANTIZATION_NONE, *QUANTIZATIONS):
         raise ValueError(f"quantize must be 'int8' or None, got {quantize!r}")
+    if float_layers is not None and quantize in (None, QUANTIZATION_NONE):
+        raise ValueError("float layers choose what an int8 export keeps float32; add "
+                         "--quantize int8")
     opset = DEFAULT_OPSET if opset is None else opset
     checkpoint = DEFAULT_CHECKPOINT if checkpoint is None else Path(checkpoint)
     if not Path(checkpoint).is_file():
@@ -261,5 +268,6 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optiona
         return quantize_int8(float_model, output, calibration_pairs=(
             DEFAULT_CALIBRATION_PAIRS if calibration_pairs is None else calibration_pairs),
             calibration_dir=calibration_dir,
+            **({} if float_layers is None else {"float_layers": tuple(float_layers)}),
             **({} if size is None or calibration_dir is not None
                else {"height": size[0], "width": size[1]}))

@@ -208,6 +208,21 @@ def test_export_tool_path_and_evaluation(tmp_path, models):
     recipe = json.loads({p.key: p.value for p in onnx.load(str(static)).metadata_props}
                         [META_QUANTIZATION])
     assert recipe["calibration"].endswith("on 1 PhoneStereo('train') pairs of 64x128")
+    weights = {tensor.name for tensor in onnx.load(str(static)).graph.initializer}
+    assert all(f"{layer}.bias" in weights for layer in DEFAULT_FLOAT_LAYERS
+               if not layer.startswith("upsample"))  # kept float32: no quantised bias
+    assert "Convolution4.bias_quantized" not in weights
+    # every layer int8 but predict_flow1: Convolution4's weights quantised too
+    every = export_checkpoint(tmp_path / "e.onnx", tmp_path / "m.pt", size=(64, 128),
+                              quantize="int8", calibration_pairs=1, float_layers=())
+    weights = {tensor.name for tensor in onnx.load(str(every)).graph.initializer}
+    assert "Convolution4.bias_quantized" in weights
+    assert "Convolution11.bias" in weights and "Convolution11.bias_quantized" not in weights
+    with pytest.raises(ValueError, match=r"float layers \['conv99'\] are not layers"):
+        export_checkpoint(tmp_path / "x.onnx", tmp_path / "m.pt", quantize="int8",
+                          calibration_pairs=1, float_layers=["conv99"])
+    with pytest.raises(ValueError, match="add --quantize int8"):
+        export_checkpoint(tmp_path / "x.onnx", tmp_path / "m.pt", float_layers=["conv1"])
     result = int8_accuracy({"float32": float_model, "int8": int8_model}, "phone", "test",
                            num_pairs=2, size=(64, 96))
     assert result["float32"]["pairs"] == result["int8"]["pairs"] == 2

@@ -42,6 +42,7 @@ from zole.onnx_runtime import (DEPLOY_LAYOUT, GRAPH_DEPLOY, GRAPH_RAW, META_ARCH
 from zole.pt_format import check_finite
 
 __all__ = ["DEFAULT_OPSET", "TRACE_SIZE", "QUANTIZATION_NONE", "DEFAULT_CALIBRATION_PAIRS",
+           "DEFAULT_FLOAT_LAYERS",
            "META_MEAN_RIGHT", "export_network", "export_onnx", "set_metadata"]
 
 # Opset 18: the first with Resize antialias (needed by the deploy pipeline); onnxruntime 1.14+.
@@ -53,6 +54,18 @@ QUANTIZATION_NONE = "none"
 # Target-domain pairs the int8 ranges are calibrated on (zole.onnx.quantize; defined here, where
 # the command line can read it without importing onnxruntime.quantization).
 DEFAULT_CALIBRATION_PAIRS = 32
+# Layers kept float32 besides predict_flow1 by the int8 recipe (zole.onnx.quantize; defined
+# here for the command line, like DEFAULT_CALIBRATION_PAIRS), by the per-layer sensitivity
+# sweeps (``zole.onnx.quantize.sensitivity_sweep``, docs/int8.md): on PhoneStereo("val")
+# Convolution4 (iconv4) is the one layer whose int8 error costs much (0.185 px of 48 val
+# pairs; every other layer <= 0.02 px); on the source domain, whose disparities reach 80 px,
+# the flow path at 1/8 and 1/4 resolution too (upsample_flow4to3 0.69 px, Convolution8 =
+# iconv2 0.50, upsample_flow3to2 0.17): with the four float32, the source split's int8 EPE
+# change falls from +1.70 to +0.60 px (calibrated there), the phone split's stays +0.04. On
+# the AVX2 EPYC that cost no time (0.5%); on an AVX-512 VNNI CPU every layer int8 runs some
+# 5% faster (25 Dec 2026), for +0.03 px on the phone test split: ``--float-layers none``.
+DEFAULT_FLOAT_LAYERS: Tuple[str, ...] = ("Convolution4", "Convolution8", "upsample_flow4to3",
+                                         "upsample_flow3to2")
 # metadata_props key of the right image's mean (JSON, 3 values; img1s_aug). META_MEAN holds the
 # left image's, as it did when there was one mean for both (a file without this key).
 META_MEAN_RIGHT = "zole.mean_right"

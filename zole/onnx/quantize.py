@@ -52,7 +52,7 @@ from onnxruntime.quantization.quant_utils import load_model_with_shape_infer
 from zole.data import InMemoryCache, PhoneFolder, PhoneStereo
 from zole.data.factory import evaluation_data
 from zole.io import atomic_write
-from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS
+from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS
 from zole.onnx.pipeline import DEPLOY_NODE_PREFIX
 from zole.onnx_runtime import (CALIBRATION_SIZE, DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH,
                                META_QUANTIZATION, RAW_OUTPUT, StereoSession)
@@ -88,15 +88,6 @@ CALIBRATION_METHODS = {"minmax": CalibrationMethod.MinMax,
 # 99.99th -0.007, |margin| +0.001 (-0.015 .. +0.014): the default is the closest and stays.
 DEFAULT_CALIBRATION = "percentile"
 CALIBRATION_CONFIDENCE = 0.95
-# Layers kept float32 besides predict_flow1, by the per-layer sensitivity sweeps
-# (``sensitivity_sweep``, docs/int8.md): on PhoneStereo("val") Convolution4 (iconv4) is the one
-# layer whose int8 error costs much (0.185 px of 48 val pairs; every other layer <= 0.02 px); on
-# the source domain, whose disparities reach 80 px, the flow path at 1/8 and 1/4 resolution
-# too (upsample_flow4to3 0.69 px, Convolution8 = iconv2 0.50, upsample_flow3to2 0.17): with the
-# four float32, the source split's int8 EPE change falls from +1.70 to +0.60 px (calibrated
-# there), the phone split's stays +0.04, and the speed is the same to 0.5%.
-DEFAULT_FLOAT_LAYERS: Sequence[str] = ("Convolution4", "Convolution8", "upsample_flow4to3",
-                                      "upsample_flow3to2")
 
 
 def _check_pair_count(num_pairs) -> None:
@@ -191,6 +182,14 @@ def float_nodes(model: onnx.ModelProto, float_layers: Iterable[str] = ()) -> Lis
     scopes = (DEPLOY_NODE_PREFIX,) + tuple(f"/{layer}/" for layer in float_layers)
     return [node.name for node in model.graph.node
             if node.name.startswith(scopes) or RAW_OUTPUT in node.output]
+
+
+def _check_float_layers(model: onnx.ModelProto, float_layers: Sequence[str]) -> None:
+    known = quantizable_layers(model)
+    unknown = [layer for layer in float_layers if layer not in known]
+    if unknown:
+        raise ValueError(f"float layers {unknown} are not layers of this network; its "
+                         f"quantisable layers are {', '.join(known)}")
 
 
 def _check_deploy(path: Path, model: onnx.ModelProto) -> None:
@@ -318,6 +317,7 @@ def quantize_with_ranges(float_model, output, ranges: TensorsData,
     source = onnx.load(str(float_model))
     _check_deploy(float_model, source)
     float_layers = list(float_layers)
+    _check_float_layers(source, float_layers)
     # What quantize_static does once it has the ranges (per_channel, no reduce_range).
     quantizer = QDQQuantizer(load_model_with_shape_infer(float_model), True, False,
                              QuantType.QInt8, QuantType.QUInt8, ranges, [],
@@ -349,6 +349,8 @@ def quantize_int8(float_model, output, calibration_pairs: int = DEFAULT_CALIBRAT
     model ``float_model`` (the recipe of the module docstring), calibrated on
     ``calibration_reader(calibration_pairs, calibration_dir)``: a folder of the user's own
     pairs, or PhoneStereo("train")."""
+    float_layers = list(float_layers)
+    _check_float_layers(onnx.load(str(float_model), load_external_data=False), float_layers)
     reader = calibration_reader(calibration_pairs, calibration_dir, **phone_options)
     ranges = calibrate(float_model, method, op_types=op_types, reader=reader)
     return quantize_with_ranges(float_model, output, ranges, float_layers, op_types, recipe={
