@@ -81,9 +81,17 @@ def test_rewrites_keep_the_result_and_the_weight_names(model):
     assert {tensor.name for tensor in optimized.graph.initializer} == keys
     folded_names = {tensor.name for tensor in folded.graph.initializer}
     assert any(name.endswith("/subpixel") for name in folded_names)
-    # conv1 (7 x 7, stride 2, 3 channels) on a space-to-depth input in the quantiser's export only
-    assert ops["folded"]["SpaceToDepth"] == 1 and ops["optimized"]["SpaceToDepth"] == 0
+    # conv1 and conv2 run per view on their one weight (no batch Concat / Slice of the views)
+    for layer in ("conv1", "conv2"):
+        readers = [node for node in plain.graph.node if f"{layer}.weight" in node.input]
+        assert len(readers) == 2 and len({node.input[0] for node in readers}) == 2
+    assert not any(node.op_type == "Concat" and set(node.input) == {"img0", "img1"}
+                   for node in plain.graph.node)
+    # conv1 (7 x 7, stride 2, 3 channels) on a space-to-depth input in the quantiser's export
+    # only, one per view, both on one stored weight
+    assert ops["folded"]["SpaceToDepth"] == 2 and ops["optimized"]["SpaceToDepth"] == 0
     assert "conv1.weight/space_to_depth" in folded_names and "conv1.weight" not in folded_names
+    assert sum(t.name == "conv1.weight/space_to_depth" for t in folded.graph.initializer) == 1
     arrays = {t.name: onnx.numpy_helper.to_array(t) for t in folded.graph.initializer}
     arrays.update(unfold_weights(arrays))
     for key in keys:

@@ -189,6 +189,11 @@ def test_calibration_methods_and_float_layers(models, tmp_path):
                    for node in proto.graph.node)
     recipe = json.loads({p.key: p.value for p in proto.metadata_props}[META_QUANTIZATION])
     assert recipe["float_nodes"].endswith("conv3, corr")
+    # a layer run once per view (conv1: scopes /conv1/ and /conv1_1/) is kept float32 in both
+    stem = quantize_with_ranges(float_model, tmp_path / "stem.onnx", minmax, ["conv1"])
+    weights = {tensor.name for tensor in onnx.load(str(stem)).graph.initializer}
+    assert "conv1.weight/space_to_depth" in weights and "conv2.weight_quantized" in weights
+    assert not any(name.startswith("conv1.weight/space_to_depth_") for name in weights)
     sweep = sensitivity_sweep(float_model, minmax, tmp_path, ["conv1", "corr"], num_pairs=2,
                               size=(64, 96))
     assert sorted(sweep) == ["", "conv1", "corr"] and all(np.isfinite(list(sweep.values())))

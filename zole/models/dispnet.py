@@ -412,12 +412,22 @@ class _DispNet(nn.Module):
     def _run_layer(self, entry: LayerSpec, blobs: Dict[str, torch.Tensor],
                    stacks: Dict[Tuple[str, ...], torch.Tensor]) -> None:
         module = getattr(self, entry.name)
-        # Shared weights (conv1/conv2 on both views): one call on the stacked batch is faster
-        # than two and is exactly Caffe's semantics of one layer with two bottoms. A stack that
-        # an earlier shared layer made (conv1's output for conv2) is read as it is: stacking
-        # its two halves again would copy it, in PyTorch as in the exported ONNX graph.
+        # Shared weights (conv1/conv2 on both views): in PyTorch one call on the stacked batch
+        # is faster than two and is exactly Caffe's semantics of one layer with two bottoms. A
+        # stack that an earlier shared layer made (conv1's output for conv2) is read as it is:
+        # stacking its two halves again would copy it.
         views = tuple(group[0] for group in entry.bottoms)
-        if len(views) > 1 and all(len(group) == 1 for group in entry.bottoms) and views in stacks:
+        shared = len(views) > 1 and all(len(group) == 1 for group in entry.bottoms)
+        if shared and torch.onnx.is_in_onnx_export():
+            # In the ONNX graph one Conv per view on the one weight: onnxruntime runs a
+            # convolution in its blocked NCHWc layout, and the batch Slice that splits a stacked
+            # output back into the views would force it back to NCHW first. Per view the float32
+            # export of the shipped width runs 6-9% faster, width 1.0 1-3% (docs/int8.md).
+            for top, view in zip(entry.tops, views):
+                y = module(blobs[view])
+                blobs[top] = F.leaky_relu(y, LEAKY_SLOPE) if entry.leaky_relu else y
+            return
+        if shared and views in stacks:
             x = stacks[views]
         else:
             inputs = [blobs[g[0]] if len(g) == 1 else torch.cat([blobs[b] for b in g], 1)

@@ -160,16 +160,40 @@ def _metadata(model: onnx.ModelProto) -> Dict[str, str]:
     return {prop.key: prop.value for prop in model.metadata_props}
 
 
+def _scope(node: onnx.NodeProto) -> Optional[str]:
+    """The first scope of a network node's name (``/conv3/Conv`` -> ``conv3``), None outside one."""
+    parts = node.name.split("/")
+    return parts[1] if len(parts) > 2 and not parts[0] else None
+
+
+def _scope_layers(model: onnx.ModelProto) -> Dict[str, str]:
+    """The layer (Caffe name) of every node scope. A scope is its layer's name, but a module
+    called twice (conv1 and conv2, once per view) gets a second scope (``conv1_1``): a scope's
+    layer is therefore read from the weight its Conv reads (``conv1.weight``, or a rearranged
+    ``conv1.weight/space_to_depth``), the scope's own name where its Conv reads none."""
+    layers: Dict[str, str] = {}
+    for node in model.graph.node:
+        scope = _scope(node)
+        if scope is None:
+            continue
+        if node.op_type == "Conv" and len(node.input) > 1 and ".weight" in node.input[1]:
+            layers[scope] = node.input[1].split(".weight")[0]
+        else:
+            layers.setdefault(scope, scope)
+    return layers
+
+
 def quantizable_layers(model: onnx.ModelProto) -> List[str]:
-    """The network's layers by their Caffe name, in graph order: the first scope of the node
-    names (``/conv3/Conv`` -> ``conv3``; the rewritten ``/Convolution10/Conv/blocked/...`` and
-    ``/deconv5/ConvTranspose/subpixel/...`` count as their layer) of every Conv and MatMul
-    (``corr``), except the one that makes ``predict_flow1``, which stays float32."""
+    """The network's layers by their Caffe name, in graph order (``_scope_layers``: the
+    rewritten ``/Convolution10/Conv/blocked/...`` and ``/deconv5/ConvTranspose/subpixel/...``
+    count as their layer, both views' ``/conv1/`` and ``/conv1_1/`` as conv1) of every Conv and
+    MatMul (``corr``), except the one that makes ``predict_flow1``, which stays float32."""
+    scopes = _scope_layers(model)
     layers: List[str] = []
     for node in model.graph.node:
-        if (node.op_type in ("Conv", "MatMul") and node.name.startswith("/")
+        if (node.op_type in ("Conv", "MatMul") and _scope(node) is not None
                 and RAW_OUTPUT not in node.output):
-            layer = node.name.split("/")[1]
+            layer = scopes[_scope(node)]
             if layer not in layers:
                 layers.append(layer)
     return layers
@@ -178,10 +202,11 @@ def quantizable_layers(model: onnx.ModelProto) -> List[str]:
 def float_nodes(model: onnx.ModelProto, float_layers: Iterable[str] = ()) -> List[str]:
     """Nodes kept float32: the deploy pipeline's own (``deploy/``), the one producing
     ``predict_flow1`` (as uint8 its range of some 60 px would be cut into 0.25 px steps) and
-    every node of the layers ``float_layers`` (scopes ``/<layer>/``)."""
-    scopes = (DEPLOY_NODE_PREFIX,) + tuple(f"/{layer}/" for layer in float_layers)
+    every node of the layers ``float_layers`` (their scopes, ``_scope_layers``)."""
+    scopes, wanted = _scope_layers(model), set(float_layers)
     return [node.name for node in model.graph.node
-            if node.name.startswith(scopes) or RAW_OUTPUT in node.output]
+            if node.name.startswith(DEPLOY_NODE_PREFIX) or RAW_OUTPUT in node.output
+            or scopes.get(_scope(node)) in wanted]
 
 
 def _check_float_layers(model: onnx.ModelProto, float_layers: Sequence[str]) -> None:
