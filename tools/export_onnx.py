@@ -71,12 +71,10 @@ def main(argv) -> int:
             raise UserError("--calibration-dir calibrates an int8 export; add --quantize int8")
         if not os.path.isdir(args.calibration_dir):
             raise UserError(f"--calibration-dir {args.calibration_dir}: no such folder")
-    float_layers = args.float_layers
-    if float_layers is not None:
-        if args.quantize is None:
-            raise UserError("--float-layers chooses what an int8 export keeps float32; add "
-                            "--quantize int8")
-        float_layers = [] if float_layers in ([], ["none"]) else float_layers
+    if args.float_layers is not None and args.quantize is None:
+        raise UserError("--float-layers chooses what an int8 export keeps float32; add "
+                        "--quantize int8")
+    float_layers = [] if args.float_layers == ["none"] else args.float_layers
     check_writable_output(args.output, "--output")
     refuse_overwriting_inputs([("--output", args.output)], [("--checkpoint", args.checkpoint)])
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)

@@ -231,8 +231,8 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optiona
     ``float_layers``: the layers kept float32 besides predict_flow1 (None: the recipe's
     ``DEFAULT_FLOAT_LAYERS``; empty: every other layer int8, a few percent faster for some
     accuracy on wide disparities: docs/int8.md)."""
-    from zole.onnx.export import (DEFAULT_CALIBRATION_PAIRS, DEFAULT_OPSET, QUANTIZATION_NONE,
-                                  export_onnx)
+    from zole.onnx.export import (DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS, DEFAULT_OPSET,
+                                  QUANTIZATION_NONE, export_onnx)
 
     output = Path(output)
     if output.suffix.lower() != ".onnx":
@@ -268,6 +268,6 @@ def export_checkpoint(output, checkpoint=None, raw: bool = False, opset: Optiona
         return quantize_int8(float_model, output, calibration_pairs=(
             DEFAULT_CALIBRATION_PAIRS if calibration_pairs is None else calibration_pairs),
             calibration_dir=calibration_dir,
-            **({} if float_layers is None else {"float_layers": tuple(float_layers)}),
+            float_layers=DEFAULT_FLOAT_LAYERS if float_layers is None else tuple(float_layers),
             **({} if size is None or calibration_dir is not None
                else {"height": size[0], "width": size[1]}))

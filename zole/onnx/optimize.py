@@ -165,11 +165,11 @@ class _Rewriter:
     def initializer(self, name: str, value: np.ndarray) -> str:
         """A new initializer, or the one of that name already made (two Convs on one weight,
         as conv1 and conv2 on the two views, share the rearranged weight too)."""
-        for existing in self.graph.initializer:
-            if existing.name == name:
-                if not np.array_equal(numpy_helper.to_array(existing), value):
-                    raise AssertionError(f"initializer {name} made twice with different values")
-                return name
+        if name in self.weights:
+            if not np.array_equal(self.weights[name], value):
+                raise AssertionError(f"initializer {name} made twice with different values")
+            return name
+        self.weights[name] = value
         self.graph.initializer.append(numpy_helper.from_array(np.ascontiguousarray(value), name))
         return name
 

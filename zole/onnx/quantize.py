@@ -191,9 +191,9 @@ def quantizable_layers(model: onnx.ModelProto) -> List[str]:
     scopes = _scope_layers(model)
     layers: List[str] = []
     for node in model.graph.node:
-        if (node.op_type in ("Conv", "MatMul") and _scope(node) is not None
-                and RAW_OUTPUT not in node.output):
-            layer = scopes[_scope(node)]
+        scope = _scope(node)
+        if node.op_type in ("Conv", "MatMul") and scope is not None and RAW_OUTPUT not in node.output:
+            layer = scopes[scope]
             if layer not in layers:
                 layers.append(layer)
     return layers
