@@ -10,8 +10,10 @@ import torch.nn.functional as F
 
 from zole.models import build_model
 from zole.onnx.export import export_network
-from zole.onnx.optimize import (NCHWC_BLOCK, space_to_depth_weight, space_to_depth_weight_inverse,
-                                subpixel_weight, subpixel_weight_inverse, unfold_weights)
+from zole.onnx.optimize import (NCHWC_BLOCK, SYMMETRIC_INPUT_ALIGNMENT, SYMMETRIC_OUTPUT_CHANNELS,
+                                align_symmetric_int8_convs, space_to_depth_weight,
+                                space_to_depth_weight_inverse, subpixel_weight,
+                                subpixel_weight_inverse, unfold_weights)
 
 
 def test_subpixel_weight_is_the_deconvolution():
@@ -42,6 +44,12 @@ def test_unfold_weights_restores_slices_and_phases():
     assert np.array_equal(restored["c.weight"], conv)
     assert np.array_equal(restored["d.weight"], deconv)
     assert np.array_equal(restored["d.bias"], bias)
+    # zero channels appended for the int8 kernels, also on a slice: cropped first
+    padded = np.zeros((16, 4, 3, 3), np.float32)
+    padded[:4, :2] = conv[:, 5:]
+    restored = unfold_weights({"c.weight/in_0_5": conv[:, :5], "c.weight/in_5_7/padded_4_2": padded,
+                               "b/padded_2": np.concatenate([bias, np.zeros(14, np.float32)])})
+    assert np.array_equal(restored["c.weight"], conv) and np.array_equal(restored["b"], bias)
 
 
 def _run(model: onnx.ModelProto, feed):
@@ -152,3 +160,47 @@ def test_drop_dead_nodes_keeps_what_the_output_needs():
     assert [node.name for node in graph.graph.node] == ["used", "out"]
     feed = {"x": np.array([-1.0, 2.0], np.float32)}
     np.testing.assert_array_equal(_run(graph, feed), [-0.0, -2.0])
+
+
+def test_symmetric_int8_alignment_keeps_the_result_and_the_weights(model):
+    """Zero channels where MLAS's symmetric int8 convolution needs them: the outputs stay the
+    same, the float32 Convs named keep their weights, and the weights come back cropped."""
+    folded = export_network(model, fold_weights=True)
+    aligned = onnx.ModelProto()
+    aligned.CopyFrom(folded)
+    last = next(node.name for node in folded.graph.node if "predict_flow1" in node.output)
+    kept = [last] + [node.name for node in folded.graph.node if node.name.startswith("/Convolution8/")]
+    new_tensors = align_symmetric_int8_convs(aligned, kept)
+    weights = {t.name: onnx.numpy_helper.to_array(t) for t in aligned.graph.initializer}
+    producers = {out: node for node in aligned.graph.node for out in node.output}
+    shapes = {node.name: weights[node.input[1]].shape for node in aligned.graph.node
+              if node.op_type == "Conv"}
+    for name, shape in shapes.items():
+        if name in kept:
+            assert "/padded_" not in next(n.input[1] for n in aligned.graph.node if n.name == name)
+        elif "upsample_flow" not in name:  # 4 phases of 1 channel: left as they are
+            assert shape[1] % SYMMETRIC_INPUT_ALIGNMENT == 0, (name, shape)
+            assert shape[0] >= SYMMETRIC_OUTPUT_CHANNELS, (name, shape)
+    # conv3 reads the correlation's 81 channels and conv_redir's 16 through a Pad to 100;
+    # iconv1's two halves (8 outputs) and the predict_flow layers (1) get zero filters to 16
+    assert shapes["/conv3/Conv"][1] == 100
+    assert producers[next(n.input[0] for n in aligned.graph.node
+                          if n.name == "/conv3/Conv")].op_type == "Pad"
+    assert shapes["/Convolution10/Conv/blocked/wide_conv"][0] == 16
+    assert shapes["/Convolution10/Conv/blocked/thin_conv"] [:2] == (16, 12)
+    assert shapes["/Convolution9/Conv"][0] == 16 and shapes["/Convolution1/Conv"][0] == 16
+    # predict_flow1 stays float32 as it was and reads iconv1's 8 real channels
+    assert shapes[last] == (1, 8, 3, 3) and producers[
+        next(n.input[0] for n in aligned.graph.node if n.name == last)].op_type == "Slice"
+    assert all(producers[name].op_type in ("Pad", "Slice") and producers[name].input[0] == origin
+               for name, origin in new_tensors.items())
+    arrays = dict(weights)
+    arrays.update(unfold_weights(arrays))
+    for key, value in model.state_dict().items():
+        if key != "mean":
+            assert np.array_equal(arrays[key], value.numpy()), key
+    torch.manual_seed(2)
+    feed = {"img0": torch.randn(1, 3, 64, 128).numpy(), "img1": torch.randn(1, 3, 64, 128).numpy()}
+    reference = _run(folded, feed)
+    assert np.abs(reference).max() > 0.1
+    np.testing.assert_allclose(_run(aligned, feed), reference, rtol=1e-5, atol=1e-5)

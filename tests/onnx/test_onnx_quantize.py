@@ -200,6 +200,34 @@ def test_calibration_methods_and_float_layers(models, tmp_path):
     assert len(set(sweep.values())) > 1 and not list(tmp_path.glob("sweep_*"))
 
 
+def test_channel_alignment_is_the_same_int8_arithmetic(models, tmp_path):
+    """The zero channels for MLAS's symmetric int8 convolution (the default) change the
+    kernels onnxruntime picks, not the numbers: the same integer sums, requantised alike."""
+    _, float_model, _ = models
+    ranges = calibrate(float_model, DEFAULT_CALIBRATION, 2, **PHONE_SIZE)
+    aligned = quantize_with_ranges(float_model, tmp_path / "aligned.onnx", ranges)
+    plain = quantize_with_ranges(float_model, tmp_path / "plain.onnx", ranges,
+                                 align_channels=False)
+    names = {path: {t.name for t in onnx.load(str(path)).graph.initializer}
+             for path in (aligned, plain)}
+    assert "conv3.weight/padded_64_97_quantized" in names[aligned]
+    assert not any("/padded_" in name for name in names[plain])
+    for path, expected in ((aligned, True), (plain, False)):
+        props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+        assert json.loads(props[META_QUANTIZATION])["channels_aligned"] is expected
+    rng = np.random.default_rng(3)
+    left = cv2.resize(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8), (128, 96))
+    right = np.ascontiguousarray(np.roll(left, -4, axis=1))
+    reference = StereoSession(plain, threads=1).run(left, right)
+    assert np.abs(reference).max() > 2.0
+    np.testing.assert_allclose(StereoSession(aligned, threads=1).run(left, right), reference,
+                               rtol=0, atol=1e-4)
+    restored, plain_weights = load_any(aligned)[0], load_any(plain)[0]
+    assert set(restored) == set(plain_weights)
+    for key, value in plain_weights.items():
+        assert torch.equal(restored[key], value), key
+
+
 def test_export_tool_path_and_evaluation(tmp_path, models):
     model, float_model, int8_model = models
     save_checkpoint(tmp_path / "m.pt", model)

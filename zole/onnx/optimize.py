@@ -21,6 +21,11 @@ and ``zole.onnx.weights`` inverts them (``unfold_weights``).
 a block while the leading parts fill whole blocks is computed as
 ``Conv(Concat(leading), W[:, :c]) + Conv(Concat(trailing), W[:, c:])`` (bias on the first).
 
+``align_symmetric_int8_convs`` (the quantiser's, on the layers it quantises): zero output
+channels up to 16 and zero input channels up to a multiple of 4, which MLAS's symmetric int8
+convolution needs and DispNetC's conv3 (97 inputs), iconv1 (8 outputs) and predict_flow layers
+(1 output) lack.
+
 ``drop_dead_nodes``: the Concat that a rewritten Conv read stays in the node list with no
 reader, and onnxruntime runs such nodes (at width 1.0 and 1024 x 1024, five Concats and 40 ms of
 a 3.5 s run); they are removed last.
@@ -42,7 +47,8 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-__all__ = ["NCHWC_BLOCK", "drop_dead_nodes", "optimize_for_cpu", "space_to_depth_stems",
+__all__ = ["NCHWC_BLOCK", "SYMMETRIC_INPUT_ALIGNMENT", "SYMMETRIC_OUTPUT_CHANNELS",
+           "align_symmetric_int8_convs", "drop_dead_nodes", "optimize_for_cpu", "space_to_depth_stems",
            "space_to_depth_weight", "space_to_depth_weight_inverse", "split_thin_concat_inputs",
            "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
            "unfold_weights"]
@@ -57,6 +63,14 @@ _SUBPIXEL_TAPS = ((3, 1), (2, 0))
 SUBPIXEL_SUFFIX = "/subpixel"
 SLICE_SUFFIX = "/in_"
 SPACE_TO_DEPTH_SUFFIX = "/space_to_depth"
+PADDED_SUFFIX = "/padded_"
+# MLAS's symmetric int8 convolution (the indirect-buffer kernels of QLinearConv with int8
+# weights of zero point 0) takes a Conv only if its input channels are a multiple of 4 and it
+# has at least 16 output channels, a multiple of 8 (AVX2, AVX-VNNI) or 4 (AVX-512); every
+# other QLinearConv runs as im2col and a u8 x s8 GEMM, twice as slow on these layers
+# (docs/int8.md). 16 output channels meet every x86 kernel's rule.
+SYMMETRIC_INPUT_ALIGNMENT = 4
+SYMMETRIC_OUTPUT_CHANNELS = 16
 
 
 def subpixel_weight(weight: np.ndarray) -> np.ndarray:
@@ -121,13 +135,26 @@ def space_to_depth_weight_inverse(blocked: np.ndarray) -> np.ndarray:
     return weight
 
 
+def _cropped(arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+    """``<name>/padded_<o>_<i>`` (or ``_<o>``, a bias) -> ``<name>``: the tensor without the
+    zero channels ``align_symmetric_int8_convs`` appended."""
+    found = {}
+    for name, array in arrays.items():
+        base, _, counts = name.rpartition(PADDED_SUFFIX)
+        sizes = counts.split("_")
+        if base and all(size.isdigit() for size in sizes) and len(sizes) <= array.ndim:
+            found[base] = array[tuple(slice(0, int(size)) for size in sizes)]
+    return found
+
+
 def unfold_weights(arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
     """The original tensors of ``fold=True`` initializers: ``<key>/subpixel`` (weight or
     tiled bias), ``<key>/space_to_depth`` and the input-channel slices
-    ``<key>/in_<start>_<stop>`` (concatenated)."""
-    found: Dict[str, np.ndarray] = {}
+    ``<key>/in_<start>_<stop>`` (concatenated), and of the int8 export's zero-padded
+    ``<name>/padded_<o>_<i>`` (``align_symmetric_int8_convs``)."""
+    found: Dict[str, np.ndarray] = _cropped(arrays)
     slices: Dict[str, List] = {}
-    for name, array in arrays.items():
+    for name, array in {**arrays, **found}.items():
         if name.endswith(SPACE_TO_DEPTH_SUFFIX):
             found[name[: -len(SPACE_TO_DEPTH_SUFFIX)]] = space_to_depth_weight_inverse(array)
         elif name.endswith(SUBPIXEL_SUFFIX):
@@ -366,6 +393,122 @@ def space_to_depth_stems(model: onnx.ModelProto) -> int:
         count += 1
     rewriter.finish()
     return count
+
+
+def _conv_weight(rewriter: "_Rewriter", node: onnx.NodeProto) -> Optional[np.ndarray]:
+    """The 4-D initializer weight of a plain (group 1) Conv, None for any other node."""
+    if node.op_type != "Conv" or _attributes(node).get("group", 1) != 1 or len(node.input) < 2:
+        return None
+    weight = rewriter.weights.get(node.input[1])
+    return weight if weight is not None and weight.ndim == 4 else None
+
+
+def _round_up(value: int, multiple: int) -> int:
+    return -(-value // multiple) * multiple
+
+
+def align_symmetric_int8_convs(model: onnx.ModelProto, float_nodes=()) -> Dict[str, str]:
+    """Rewrite in place, weights stored (a ``fold=True`` export, before quantisation), so that
+    the Convs to be quantised (not named in ``float_nodes``) meet the channel rules of MLAS's
+    symmetric int8 convolution (``SYMMETRIC_INPUT_ALIGNMENT``, ``SYMMETRIC_OUTPUT_CHANNELS``),
+    with the same outputs (zero weights on zero channels):
+
+    - a Conv with fewer than 16 output channels (iconv1's two halves: 8; the predict_flow
+      layers: 1) gets zero filters up to 16, when its output (alone, or summed with the
+      other half of a split layer, then perhaps through a LeakyReLU, which keeps 0 at 0)
+      reaches only Convs; they get zero input channels for them;
+    - a Conv whose input channels are not a multiple of 4 (conv3: the correlation's 81
+      channels and conv_redir's 16; the flow's one channel) and which has 16 outputs or more
+      reads its input through a Pad of zero channels up to the multiple (int8 after
+      ``zole.onnx.quantize.integer_data_movement``: the zero point), with zero weights on them.
+
+    The padded weights and biases are stored as ``<name>/padded_<o>_<i>`` and
+    ``<name>/padded_<o>`` (``unfold_weights`` crops them). A padded Conv keeps its output
+    tensor, so a calibration of the unpadded graph holds for it (the zero channels lie inside
+    every range). Returns ``{Pad output: its input}``, the new tensors, whose ranges are
+    their inputs'."""
+    rewriter = _Rewriter(model)
+    skip = set(float_nodes)
+    consumers: Dict[str, List[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    outputs = {item.name for item in model.graph.output}
+
+    def quantised_conv(node):
+        return None if node is None or node.name in skip else _conv_weight(rewriter, node)
+
+    shape = {node.name: list(weight.shape[:2]) for node in model.graph.node
+             for weight in [_conv_weight(rewriter, node)] if weight is not None}
+    crop: Dict[str, int] = {}  # float Convs that read the padded tensor: its real channels
+    for node in model.graph.node:
+        weight = quantised_conv(node)
+        if weight is None or weight.shape[0] >= SYMMETRIC_OUTPUT_CHANNELS:
+            continue
+        group, tensor = [node], node.output[0]
+        users = consumers.get(tensor, [])
+        if len(users) == 1 and users[0].op_type == "Add":
+            other = [rewriter.producers.get(name) for name in users[0].input if name != tensor]
+            other_weight = quantised_conv(other[0]) if len(other) == 1 else None
+            if other_weight is None or other_weight.shape[0] != weight.shape[0]:
+                continue
+            group, tensor = [node, other[0]], users[0].output[0]
+        users = consumers.get(tensor, [])
+        if len(users) == 1 and users[0].op_type in ("LeakyRelu", "Relu"):
+            tensor = users[0].output[0]
+        users = consumers.get(tensor, [])
+        if (tensor in outputs or not users
+                or any(_conv_weight(rewriter, user) is None or user.input[0] != tensor
+                       or list(user.input).count(tensor) != 1 for user in users)):
+            continue
+        for member in group:
+            shape[member.name][0] = max(shape[member.name][0], SYMMETRIC_OUTPUT_CHANNELS)
+        for user in users:
+            if user.name in skip:
+                crop[user.name] = int(weight.shape[0])
+            else:
+                shape[user.name][1] = max(shape[user.name][1], SYMMETRIC_OUTPUT_CHANNELS)
+
+    new_tensors: Dict[str, str] = {}
+    for node in list(model.graph.node):
+        weight = _conv_weight(rewriter, node)
+        if weight is None:
+            rewriter.nodes.append(node)
+            continue
+        c_out, c_in = shape[node.name]
+        rewriter.prefix = node.name + "/aligned/"
+        inputs = list(node.input)
+        if node.name in crop:  # a float32 Conv reads the real channels only
+            inputs[0] = rewriter.node("Slice", [node.input[0]] + [
+                rewriter.constant(name, np.array([value], np.int64)) for name, value in
+                (("starts", 0), ("ends", crop[node.name]), ("axes", 1))], "crop")
+            new_tensors[inputs[0]] = node.input[0]
+        if (node.name not in skip and c_in % SYMMETRIC_INPUT_ALIGNMENT
+                and c_out >= SYMMETRIC_OUTPUT_CHANNELS):
+            c_in = _round_up(c_in, SYMMETRIC_INPUT_ALIGNMENT)
+            pads = np.zeros(8, np.int64)
+            pads[5] = c_in - shape[node.name][1]  # appended after the input's channels
+            inputs[0] = rewriter.node("Pad", [node.input[0], rewriter.constant("pads", pads)],
+                                      "input")
+            new_tensors[inputs[0]] = node.input[0]
+        if (c_out, c_in) == tuple(weight.shape[:2]) and inputs == list(node.input):
+            rewriter.nodes.append(node)
+            continue
+        if (c_out, c_in) != tuple(weight.shape[:2]):
+            padded = np.zeros((c_out, c_in) + weight.shape[2:], weight.dtype)
+            padded[: weight.shape[0], : weight.shape[1]] = weight
+            inputs[1] = rewriter.initializer(
+                f"{node.input[1]}{PADDED_SUFFIX}{weight.shape[0]}_{weight.shape[1]}", padded)
+        if len(inputs) > 2 and inputs[2] and c_out != weight.shape[0]:
+            bias = rewriter.weights[inputs[2]]
+            inputs[2] = rewriter.initializer(f"{inputs[2]}{PADDED_SUFFIX}{bias.shape[0]}",
+                                             np.concatenate([bias, np.zeros(
+                                                 c_out - bias.shape[0], bias.dtype)]))
+        rewriter.nodes.append(helper.make_node("Conv", inputs, list(node.output), name=node.name,
+                                               **_attributes(node)))
+    rewriter.finish()
+    _drop_unused_initializers(model)
+    return new_tensors
 
 
 def drop_dead_nodes(model: onnx.ModelProto) -> int:

@@ -22,7 +22,11 @@ quantise per output channel, ``zole.onnx.optimize``) in two steps:
    predict_flow1 without float round trips. Float32 stay the deploy pipeline's own nodes
    (preprocessing, both Resizes, the final scaling), the last convolution (``predict_flow1``)
    and ``DEFAULT_FLOAT_LAYERS``, the layers whose quantisation costs the most EPE by the
-   per-layer ``sensitivity_sweep``. ``integer_data_movement`` then removes the float round
+   per-layer ``sensitivity_sweep``. Before quantising, ``align_symmetric_int8_convs``
+   (``zole.onnx.optimize``) gives the Convs to be quantised the channel counts of MLAS's
+   symmetric int8 convolution (zero channels: conv3's 97 inputs to 100, iconv1's 8 and the
+   predict_flow layers' 1 outputs to 16), which runs them twice as fast as its im2col GEMM,
+   with the same integer sums. ``integer_data_movement`` then removes the float round
    trips the quantiser leaves and onnxruntime does not (the correlation's Pad).
 
 ``int8_accuracy`` measures a model as ``tools/evaluate.py --model`` does (the EPE on any
@@ -53,6 +57,7 @@ from zole.data import InMemoryCache, PhoneFolder, PhoneStereo
 from zole.data.factory import evaluation_data
 from zole.io import atomic_write
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS
+from zole.onnx.optimize import align_symmetric_int8_convs
 from zole.onnx.pipeline import DEPLOY_NODE_PREFIX
 from zole.onnx_runtime import (CALIBRATION_SIZE, DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH,
                                META_QUANTIZATION, RAW_OUTPUT, StereoSession)
@@ -333,21 +338,33 @@ def calibrate(float_model, method: str = DEFAULT_CALIBRATION,
 def quantize_with_ranges(float_model, output, ranges: TensorsData,
                          float_layers: Iterable[str] = DEFAULT_FLOAT_LAYERS,
                          op_types=QUANTIZED_OPS,
-                         recipe: Optional[Mapping[str, object]] = None) -> Path:
+                         recipe: Optional[Mapping[str, object]] = None,
+                         align_channels: bool = True) -> Path:
     """Write the int8 QDQ model of the deploy model ``float_model`` to ``output`` (atomically)
     from the activation ``ranges`` of ``calibrate``: weights int8 symmetric per output channel,
     activations uint8 asymmetric, ``op_types`` quantised except ``float_nodes(float_layers)``.
-    metadata_props are kept, and ``zole.quantization`` holds ``recipe`` (JSON)."""
+    ``align_channels``: first ``align_symmetric_int8_convs`` (the ranges of the tensors it adds
+    are their inputs'; the same results, faster kernels). metadata_props are kept, and
+    ``zole.quantization`` holds ``recipe`` (JSON)."""
     float_model, output = Path(float_model), Path(output)
     source = onnx.load(str(float_model))
     _check_deploy(float_model, source)
     float_layers = list(float_layers)
     _check_float_layers(source, float_layers)
-    # What quantize_static does once it has the ranges (per_channel, no reduce_range).
-    quantizer = QDQQuantizer(load_model_with_shape_infer(float_model), True, False,
-                             QuantType.QInt8, QuantType.QUInt8, ranges, [],
-                             float_nodes(source, float_layers), list(op_types), {})
-    quantizer.quantize_model()
+    kept_float = float_nodes(source, float_layers)
+    if align_channels:
+        new_tensors = align_symmetric_int8_convs(source, kept_float)
+        ranges = TensorsData(ranges.calibration_method, {
+            **ranges.data, **{name: ranges.data[origin] for name, origin in new_tensors.items()
+                              if origin in ranges.data}})
+    with tempfile.TemporaryDirectory(prefix="zole_quantize_") as folder:
+        aligned = Path(folder) / "aligned.onnx"
+        onnx.save(source, str(aligned))
+        # What quantize_static does once it has the ranges (per_channel, no reduce_range).
+        quantizer = QDQQuantizer(load_model_with_shape_infer(aligned), True, False,
+                                 QuantType.QInt8, QuantType.QUInt8, ranges, [], kept_float,
+                                 list(op_types), {})
+        quantizer.quantize_model()
     quantizer.model.topological_sort()  # as quantize_static's save_model_to_file does
     quantized = quantizer.model.model
     integer_data_movement(quantized)
@@ -357,6 +374,7 @@ def quantize_with_ranges(float_model, output, ranges: TensorsData,
     recipe = {"method": "onnxruntime.quantization QDQQuantizer", "format": "QDQ",
               "weights": "int8 symmetric, per output channel", "activations": "uint8 asymmetric",
               "quantized_ops": list(op_types),
+              "channels_aligned": bool(align_channels),
               "float_nodes": ", ".join(["deploy/*", "predict_flow1"] + float_layers),
               **dict(recipe or {})}
     quantized.metadata_props.add(key=META_QUANTIZATION, value=json.dumps(recipe, sort_keys=True))
