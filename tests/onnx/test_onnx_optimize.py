@@ -105,6 +105,16 @@ def test_rewrites_keep_the_result_and_the_weight_names(model):
     for key in keys:
         assert np.array_equal(arrays[key], model.state_dict()[key].numpy()), key
 
+    # conv3 (81 + 16 = 97 input channels) reads zero channels up to 7 whole blocks in the
+    # float32 export, its weight padded in the graph (the stored conv3.weight unchanged)
+    producers = {out: node for node in optimized.graph.node for out in node.output}
+    conv3 = next(node for node in optimized.graph.node if node.name == "/conv3/Conv")
+    assert [producers[name].op_type for name in conv3.input[:2]] == ["Pad", "Pad"]
+    assert producers[conv3.input[1]].input[0] == "conv3.weight"
+    pads = next(onnx.numpy_helper.to_array(node.attribute[0].t) for node in optimized.graph.node
+                if node.output[0] == producers[conv3.input[0]].input[1])
+    assert pads.tolist() == [0, 0, 0, 0, 0, 7 * NCHWC_BLOCK - 97, 0, 0]
+    assert not any(node.op_type == "Pad" and "/blocks/" in node.name for node in folded.graph.node)
     torch.manual_seed(1)
     feed = {"img0": torch.randn(1, 3, 64, 192).numpy(), "img1": torch.randn(1, 3, 64, 192).numpy()}
     reference = _run(plain, feed)

@@ -21,6 +21,10 @@ and ``zole.onnx.weights`` inverts them (``unfold_weights``).
 a block while the leading parts fill whole blocks is computed as
 ``Conv(Concat(leading), W[:, :c]) + Conv(Concat(trailing), W[:, c:])`` (bias on the first).
 
+``pad_inputs_to_blocks`` (the float32 export's): a Conv on more than one block of channels
+but not a whole number of them (conv3) reads zero channels up to whole blocks, so that
+onnxruntime runs it in NCHWc too.
+
 ``align_symmetric_int8_convs`` (the quantiser's, on the layers it quantises): zero output
 channels up to 16 and zero input channels up to a multiple of 4, which MLAS's symmetric int8
 convolution needs and DispNetC's conv3 (97 inputs), iconv1 (8 outputs) and predict_flow layers
@@ -48,7 +52,8 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["NCHWC_BLOCK", "SYMMETRIC_INPUT_ALIGNMENT", "SYMMETRIC_OUTPUT_CHANNELS",
-           "align_symmetric_int8_convs", "drop_dead_nodes", "optimize_for_cpu", "space_to_depth_stems",
+           "align_symmetric_int8_convs", "drop_dead_nodes", "optimize_for_cpu",
+           "pad_inputs_to_blocks", "space_to_depth_stems",
            "space_to_depth_weight", "space_to_depth_weight_inverse", "split_thin_concat_inputs",
            "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
            "unfold_weights"]
@@ -407,6 +412,40 @@ def _round_up(value: int, multiple: int) -> int:
     return -(-value // multiple) * multiple
 
 
+def _channel_pads(count: int) -> np.ndarray:
+    """Pad's pads of an N x C x H x W tensor: ``count`` zero channels after the C."""
+    pads = np.zeros(8, np.int64)
+    pads[5] = count
+    return pads
+
+
+def pad_inputs_to_blocks(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> int:
+    """Rewrite in place (the float32 export, weights as initializers): a plain Conv whose
+    input has more than one block of channels but not a whole number of blocks (conv3: the
+    correlation's 81 and conv_redir's 16 at width 0.25, 145 at width 1.0), which onnxruntime
+    would run outside its NCHWc kernels, reads its input through a Pad of zero channels up to
+    whole blocks, its weight through the same Pad of its input channels (folded into a
+    constant when the session starts). The same sums. Measured (docs/int8.md): the shipped
+    width-0.25 model 3-5% faster, width 1.0 unchanged within the noise. Returns the number of
+    Convs rewritten."""
+    rewriter = _Rewriter(model)
+    count = 0
+    for node, weight in rewriter.each("Conv", lambda node, weight: (
+            weight is not None and weight.ndim == 4 and _conv_weight(rewriter, node) is not None
+            and weight.shape[1] > block and weight.shape[1] % block != 0)):
+        rewriter.prefix += "/blocks/"
+        pads = rewriter.constant("pads", _channel_pads(_round_up(int(weight.shape[1]), block)
+                                                       - int(weight.shape[1])))
+        inputs = list(node.input)
+        inputs[0] = rewriter.node("Pad", [node.input[0], pads], "input")
+        inputs[1] = rewriter.node("Pad", [node.input[1], pads], "weight")
+        rewriter.nodes.append(helper.make_node("Conv", inputs, list(node.output), name=node.name,
+                                               **_attributes(node)))
+        count += 1
+    rewriter.finish()
+    return count
+
+
 def align_symmetric_int8_convs(model: onnx.ModelProto, float_nodes=()) -> Dict[str, str]:
     """Rewrite in place, weights stored (a ``fold=True`` export, before quantisation), so that
     the Convs to be quantised (not named in ``float_nodes``) meet the channel rules of MLAS's
@@ -486,10 +525,8 @@ def align_symmetric_int8_convs(model: onnx.ModelProto, float_nodes=()) -> Dict[s
         if (node.name not in skip and c_in % SYMMETRIC_INPUT_ALIGNMENT
                 and c_out >= SYMMETRIC_OUTPUT_CHANNELS):
             c_in = _round_up(c_in, SYMMETRIC_INPUT_ALIGNMENT)
-            pads = np.zeros(8, np.int64)
-            pads[5] = c_in - shape[node.name][1]  # appended after the input's channels
-            inputs[0] = rewriter.node("Pad", [node.input[0], rewriter.constant("pads", pads)],
-                                      "input")
+            pads = rewriter.constant("pads", _channel_pads(c_in - shape[node.name][1]))
+            inputs[0] = rewriter.node("Pad", [node.input[0], pads], "input")
             new_tensors[inputs[0]] = node.input[0]
         if (c_out, c_in) == tuple(weight.shape[:2]) and inputs == list(node.input):
             rewriter.nodes.append(node)
@@ -537,12 +574,15 @@ def optimize_for_cpu(model: onnx.ModelProto, fold: bool = False) -> Dict[str, in
     """Both rewrites, in place (the channel split first: it reads the ConvTranspose weights
     that give the flow's single channel), then ``drop_dead_nodes``. ``fold``: store the
     rearranged weights (and drop the originals) instead of computing them in the graph, and
-    ``space_to_depth_stems`` (the quantiser's export: it pays in int8 only).
+    ``space_to_depth_stems`` (the quantiser's export: it pays in int8 only); without it,
+    ``pad_inputs_to_blocks`` (the float32 export: the quantiser pads for its own kernels).
     Returns how many nodes each step rewrote or removed."""
     counts = {"split_thin_concat_inputs": split_thin_concat_inputs(model, fold=fold),
               "subpixel_deconvolutions": subpixel_deconvolutions(model, fold=fold)}
     if fold:
         counts["space_to_depth_stems"] = space_to_depth_stems(model)
+    else:  # the quantiser aligns its Convs for its own kernels (align_symmetric_int8_convs)
+        counts["pad_inputs_to_blocks"] = pad_inputs_to_blocks(model)
     counts["drop_dead_nodes"] = drop_dead_nodes(model)
     if fold:
         _drop_unused_initializers(model)
