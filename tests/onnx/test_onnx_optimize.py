@@ -85,6 +85,10 @@ def test_rewrites_keep_the_result_and_the_weight_names(model):
     iconv = {name for name, _, _ in model.caffe_layers() if model.layer_spec(name).role == "iconv"}
     assert set(wide) == {name + ".weight" for name in iconv}
     assert all(channels % NCHWC_BLOCK == 0 for channels in wide.values())
+    # a split whose wide part is one tensor (Convolution10's conv1a skip) reads it directly
+    for graph in (optimized, folded):
+        assert not any(node.op_type == "Concat" and len(node.input) == 1
+                       for node in graph.graph.node)
     keys = set(model.state_dict()) - {"mean"}
     assert {tensor.name for tensor in optimized.graph.initializer} == keys
     folded_names = {tensor.name for tensor in folded.graph.initializer}
@@ -197,7 +201,7 @@ def test_symmetric_int8_alignment_keeps_the_result_and_the_weights(model):
     assert producers[next(n.input[0] for n in aligned.graph.node
                           if n.name == "/conv3/Conv")].op_type == "Pad"
     assert shapes["/Convolution10/Conv/blocked/wide_conv"][0] == 16
-    assert shapes["/Convolution10/Conv/blocked/thin_conv"] [:2] == (16, 12)
+    assert shapes["/Convolution10/Conv/blocked/thin_conv"][:2] == (16, 12)
     assert shapes["/Convolution9/Conv"][0] == 16 and shapes["/Convolution1/Conv"][0] == 16
     # predict_flow1 stays float32 as it was and reads iconv1's 8 real channels
     assert shapes[last] == (1, 8, 3, 3) and producers[

@@ -276,7 +276,8 @@ def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK,
             continue
         rewriter.prefix = node.name + "/blocked/"
         attributes = _attributes(node)
-        wide = rewriter.node("Concat", parts[:keep], "wide_input", axis=1)
+        wide = (parts[0] if keep == 1  # a Concat of one input would only copy it
+                else rewriter.node("Concat", parts[:keep], "wide_input", axis=1))
         thin = (parts[keep] if len(parts) - keep == 1
                 else rewriter.node("Concat", parts[keep:], "thin_input", axis=1))
         if fold:
