@@ -401,7 +401,7 @@ def space_to_depth_stems(model: onnx.ModelProto) -> int:
     return count
 
 
-def _conv_weight(rewriter: "_Rewriter", node: onnx.NodeProto) -> Optional[np.ndarray]:
+def _conv_weight(rewriter: _Rewriter, node: onnx.NodeProto) -> Optional[np.ndarray]:
     """The 4-D initializer weight of a plain (group 1) Conv, None for any other node."""
     if node.op_type != "Conv" or _attributes(node).get("group", 1) != 1 or len(node.input) < 2:
         return None
@@ -427,12 +427,12 @@ def pad_inputs_to_blocks(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> in
     would run outside its NCHWc kernels, reads its input through a Pad of zero channels up to
     whole blocks, its weight through the same Pad of its input channels (folded into a
     constant when the session starts). The same sums. Measured (docs/int8.md): the shipped
-    width-0.25 model 3-5% faster, width 1.0 unchanged within the noise. Returns the number of
-    Convs rewritten."""
+    width-0.25 model 3-14% faster across runs, width 1.0 unchanged within the noise. Returns
+    the number of Convs rewritten."""
     rewriter = _Rewriter(model)
     count = 0
     for node, weight in rewriter.each("Conv", lambda node, weight: (
-            weight is not None and weight.ndim == 4 and _conv_weight(rewriter, node) is not None
+            _conv_weight(rewriter, node) is not None
             and weight.shape[1] > block and weight.shape[1] % block != 0)):
         rewriter.prefix += "/blocks/"
         pads = rewriter.constant("pads", _channel_pads(_round_up(int(weight.shape[1]), block)
@@ -465,8 +465,8 @@ def align_symmetric_int8_convs(model: onnx.ModelProto, float_nodes=()) -> Dict[s
     The padded weights and biases are stored as ``<name>/padded_<o>_<i>`` and
     ``<name>/padded_<o>`` (``unfold_weights`` crops them). A padded Conv keeps its output
     tensor, so a calibration of the unpadded graph holds for it (the zero channels lie inside
-    every range). Returns ``{Pad output: its input}``, the new tensors, whose ranges are
-    their inputs'."""
+    every range). Returns the tensors it adds (the Pads' and the crops' outputs), each with
+    the tensor it is read from, whose range it has: ``{new tensor: its input}``."""
     rewriter = _Rewriter(model)
     skip = set(float_nodes)
     consumers: Dict[str, List[onnx.NodeProto]] = {}

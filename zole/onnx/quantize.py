@@ -358,10 +358,10 @@ def quantize_with_ranges(float_model, output, ranges: TensorsData,
             **ranges.data, **{name: ranges.data[origin] for name, origin in new_tensors.items()
                               if origin in ranges.data}})
     with tempfile.TemporaryDirectory(prefix="zole_quantize_") as folder:
-        aligned = Path(folder) / "aligned.onnx"
-        onnx.save(source, str(aligned))
+        prepared = Path(folder) / "prepared.onnx"
+        onnx.save(source, str(prepared))
         # What quantize_static does once it has the ranges (per_channel, no reduce_range).
-        quantizer = QDQQuantizer(load_model_with_shape_infer(aligned), True, False,
+        quantizer = QDQQuantizer(load_model_with_shape_infer(prepared), True, False,
                                  QuantType.QInt8, QuantType.QUInt8, ranges, [], kept_float,
                                  list(op_types), {})
         quantizer.quantize_model()

@@ -12,7 +12,8 @@ initializer ``conv1.weight`` but ``conv1.weight_quantized`` read through a Dequa
 node; such a key is read as that node computes it, ``(q - zero_point) x scale`` per output
 channel (``axis``), so a quantised model comes back as the float model it runs. Weights that
 ``zole.onnx.optimize`` stored rearranged (``<key>/subpixel``, ``<key>/in_<a>_<b>``, as the
-quantised export does) are put back into the state_dict layout (``unfold_weights``).
+quantised export does) or with zero channels (``<name>/padded_<o>_<i>``, the int8 model's) are
+put back into the state_dict layout (``unfold_weights``).
 """
 from __future__ import annotations
 
