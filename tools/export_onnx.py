@@ -55,7 +55,7 @@ def main(argv) -> int:
                         help="int8: the layers (Caffe names) kept float32 besides "
                              "predict_flow1 (default: the recipe's, "
                              f"{' '.join(DEFAULT_FLOAT_LAYERS)}); none, or the flag alone: "
-                             "every other layer int8, some 5%% faster, +0.03-0.04 px on the phone "
+                             "every other layer int8, 5-10%% faster, +0.03-0.04 px on the phone "
                              "test split and more lost on wide disparities (docs/int8.md)")
     args = parser.parse_args(argv)
     if (args.height is None) != (args.width is None):

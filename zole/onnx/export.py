@@ -62,8 +62,8 @@ DEFAULT_CALIBRATION_PAIRS = 32
 # the flow path at 1/8 and 1/4 resolution too (upsample_flow4to3 0.69 px, Convolution8 =
 # iconv2 0.50, upsample_flow3to2 0.17): with the four float32, the source split's int8 EPE
 # change falls from +1.70 to +0.60 px (calibrated there), the phone split's stays +0.04. On
-# the AVX2 EPYC that cost no time (0.5%); on an AVX-512 VNNI CPU every layer int8 runs some
-# 5% faster (25 Dec 2026), for +0.03-0.04 px on the phone test split: ``--float-layers none``.
+# the AVX2 EPYC that cost no time (0.5%); on an AVX-512 VNNI CPU every layer int8 runs 5-10%
+# faster (25 Dec 2026), for +0.03-0.04 px on the phone test split: ``--float-layers none``.
 DEFAULT_FLOAT_LAYERS: Tuple[str, ...] = ("Convolution4", "Convolution8", "upsample_flow4to3",
                                          "upsample_flow3to2")
 # metadata_props key of the right image's mean (JSON, 3 values; img1s_aug). META_MEAN holds the
