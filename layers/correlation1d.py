@@ -32,11 +32,13 @@ of a zero matrix and uses two more products per block. While tracing (ONNX expor
 torch.jit, torch.compile) it is one MatMul per row of the whole matrix and a "skew" reshape
 (``_traceable_correlation``), every size read from the traced shapes, so an exported graph
 runs at any input size with a few large standard ops (MatMul, Pad, Reshape, Slice) rather
-than 81 slice/multiply/reduce chains. ``correlation1d_reference`` is the plain loop over
+than 81 slice/multiply/reduce chains; only the channel count, which the weights fix, is a
+constant (the division by it a Div by a number, which the int8 export folds into a scale). ``correlation1d_reference`` is the plain loop over
 displacements that the tests compare against.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -260,6 +262,9 @@ def _traceable_correlation(left: torch.Tensor, right: torch.Tensor, pad: int, ke
                            max_displacement: int, stride_1: int, stride_2: int) -> torch.Tensor:
     """The export formulation, valid at any input size: every size comes from the traced
     tensor shapes (never ``int()``), so an ONNX graph traced at one size runs at all sizes.
+    The one exception is the channel count C of the final division, fixed by the weights
+    that make the blobs: a constant there lets ``zole.onnx.quantize.integer_data_movement``
+    fold the division into the int8 tensor's scale.
 
     With e = pad - max_displacement, the patches read the left columns [-e, W + e) (the
     eager path's n = (W' - 1) stride_1 + k of them, plus at most stride_1 - 1 more that the
@@ -283,8 +288,17 @@ def _traceable_correlation(left: torch.Tensor, right: torch.Tensor, pad: int, ke
     band = _skew_band(torch.matmul(rows_l, rows_r), 2 * d + 1)
     if stride_2 > 1:
         band = band[:, :, ::stride_2]
-    products = band.reshape(b, h, n, -1).permute(0, 3, 1, 2) / c
+    products = band.reshape(b, h, n, -1).permute(0, 3, 1, 2) / _fixed_size(c)
     return _box_filter(products, kernel_size, stride_1)
+
+
+def _fixed_size(size) -> int:
+    """A traced size that no input size changes (the channels, which the weights fix) as a
+    constant of the trace; the tracer's warning that the constant will not follow the input is
+    right for every other size, not for this one."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        return int(size)
 
 
 def correlation1d(left: torch.Tensor, right: torch.Tensor, pad: int = 40, kernel_size: int = 1,

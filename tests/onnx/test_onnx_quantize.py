@@ -151,7 +151,7 @@ def test_integer_data_movement_is_exact():
     x = np.random.default_rng(0).integers(0, 256, (2, 4), dtype=np.uint8)
     model = _pad_round_trip()
     expected = _run(model, x)
-    assert integer_data_movement(model) == {"Pad": 1, "Shape": 1}
+    assert integer_data_movement(model) == {"Pad": 1, "Shape": 1, "Div": 0, "Mul": 0}
     onnx.checker.check_model(model)
     ops = [node.op_type for node in model.graph.node]
     assert ops == ["Pad", "DequantizeLinear", "Shape"]  # the float round trip is gone
@@ -162,6 +162,41 @@ def test_integer_data_movement_is_exact():
     reflect = _pad_round_trip(constant=False)  # not zeros: must stay as it is
     assert integer_data_movement(reflect)["Pad"] == 0
     assert [node.op_type for node in reflect.graph.node].count("QuantizeLinear") == 1
+
+
+def _division_round_trip(divisor: float) -> onnx.ModelProto:
+    """x (uint8) -> DequantizeLinear -> Div by a Constant -> QuantizeLinear (its own scale)
+    -> DequantizeLinear -> y, as the quantiser leaves the correlation's division by C."""
+    inits = [numpy_helper.from_array(np.array(value, dtype), name) for name, value, dtype in (
+        ("s", 0.25, np.float32), ("z", 7, np.uint8), ("s2", 0.01, np.float32),
+        ("z2", 3, np.uint8))]
+    nodes = [helper.make_node("DequantizeLinear", ["x", "s", "z"], ["xf"], name="dq"),
+             helper.make_node("Constant", [], ["c"], name="c",
+                              value=numpy_helper.from_array(np.array(divisor, np.float32))),
+             helper.make_node("Div", ["xf", "c"], ["d"], name="div"),
+             helper.make_node("QuantizeLinear", ["d", "s2", "z2"], ["dq8"], name="q"),
+             helper.make_node("DequantizeLinear", ["dq8", "s2", "z2"], ["y"], name="dq2")]
+    graph = helper.make_graph(
+        nodes, "div", [helper.make_tensor_value_info("x", TensorProto.UINT8, [2, 4])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, 4])], inits)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=9)
+
+
+def test_integer_data_movement_folds_a_division_into_the_scale():
+    """The correlation's Div by its channel count between a DequantizeLinear and a
+    QuantizeLinear goes; the reader dequantises the first tensor with the scale / C: the float
+    value of the Div, without the second rounding (and its clipping)."""
+    x = np.arange(8, dtype=np.uint8).reshape(2, 4) * 30
+    model = _division_round_trip(32.0)
+    rounded = _run(model, x)[0]
+    assert integer_data_movement(model)["Div"] == 1
+    onnx.checker.check_model(model)
+    assert [node.op_type for node in model.graph.node] == ["DequantizeLinear"]
+    exact = (x.astype(np.float32) - 7) * np.float32(0.25 / 32.0)
+    np.testing.assert_allclose(_run(model, x)[0], exact, rtol=1e-6)
+    assert not np.allclose(rounded, exact, rtol=1e-6)  # the round trip did lose precision
+    negative = _division_round_trip(-2.0)  # a sign change would flip the order: kept
+    assert integer_data_movement(negative)["Div"] == 0
 
 
 def test_calibration_methods_and_float_layers(models, tmp_path):

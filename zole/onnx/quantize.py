@@ -46,7 +46,7 @@ from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence, 
 
 import numpy as np
 import onnx
-from onnx import helper
+from onnx import helper, numpy_helper
 from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantType,
                                       create_calibrator)
 from onnxruntime.quantization.calibrate import TensorsData
@@ -248,12 +248,17 @@ def integer_data_movement(model: onnx.ModelProto) -> Dict[str, int]:
     - a ``Shape`` of a DequantizeLinear's output reads the quantised tensor instead (same
       shape): otherwise onnxruntime gives the Shape its own copy of the DequantizeLinear and
       dequantises the whole correlation matrix only to read its shape.
+    - ``DequantizeLinear -> Div (or Mul) by a positive number -> QuantizeLinear`` (the
+      correlation's division by its channel count) goes: the readers of the QuantizeLinear
+      dequantise the first tensor with its zero point and its scale divided (multiplied) by
+      the number, which is the float value the Div computed, without the second rounding.
+      On the correlation's 81 x H x W output that round trip took 2.7% of the int8 run.
 
     onnxruntime then drops the Q/DQ pairs around the Reshape, Slice and Transpose between them
     (its QDQ propagation). Returns how many nodes of each kind were rewritten."""
     producers = {out: node for node in model.graph.node for out in node.output}
     consumers = _consumers(model)
-    dropped, counts = set(), {"Pad": 0, "Shape": 0}
+    dropped, counts = set(), {"Pad": 0, "Shape": 0, "Div": 0, "Mul": 0}
     for node in model.graph.node:
         source = producers.get(node.input[0]) if node.input else None
         if source is None or source.op_type != "DequantizeLinear":
@@ -263,6 +268,11 @@ def integer_data_movement(model: onnx.ModelProto) -> Dict[str, int]:
             counts["Shape"] += 1
             continue
         users = consumers.get(node.output[0], [])
+        if node.op_type in ("Div", "Mul"):
+            if _fold_scaling(model, node, source, users, producers, consumers):
+                dropped.update((node.name, users[0].name))
+                counts[node.op_type] += 1
+            continue
         mode = next((helper.get_attribute_value(a) for a in node.attribute if a.name == "mode"),
                     b"constant")
         if (node.op_type != "Pad" or mode not in (b"constant", "constant") or len(users) != 1
@@ -279,13 +289,47 @@ def integer_data_movement(model: onnx.ModelProto) -> Dict[str, int]:
         dropped.add(quantize.name)
         counts["Pad"] += 1
     kept = [node for node in model.graph.node if node.name not in dropped]
-    consumers = _consumers(model)
-    outputs = {item.name for item in model.graph.output}
-    kept = [node for node in kept if node.op_type != "DequantizeLinear"
-            or consumers.get(node.output[0]) or node.output[0] in outputs]
+    read = {name for node in kept for name in node.input}
+    read.update(item.name for item in model.graph.output)
+    kept = [node for node in kept if node.op_type not in ("DequantizeLinear", "Constant")
+            or node.output[0] in read]
     del model.graph.node[:]
     model.graph.node.extend(kept)
     return counts
+
+
+def _scalar(model: onnx.ModelProto, name: str, producers) -> Optional[np.ndarray]:
+    """The value of a one-element initializer or Constant output, None for anything else."""
+    found = next((numpy_helper.to_array(t) for t in model.graph.initializer if t.name == name),
+                 None)
+    node = producers.get(name)
+    if found is None and node is not None and node.op_type == "Constant":
+        value = next((a.t for a in node.attribute if a.name == "value"), None)
+        found = numpy_helper.to_array(value) if value is not None else None
+    return found if found is not None and found.size == 1 else None
+
+
+def _fold_scaling(model: onnx.ModelProto, node: onnx.NodeProto, source: onnx.NodeProto,
+                  users, producers, consumers) -> bool:
+    """``DequantizeLinear (source) -> node (Div or Mul by a positive number) ->
+    QuantizeLinear`` whose readers are all DequantizeLinear: rewire the readers to the source's
+    quantised tensor, its zero point and its scale divided (multiplied) by the number
+    (``integer_data_movement``). Returns whether it did."""
+    factor = _scalar(model, node.input[1], producers)
+    scale = _scalar(model, source.input[1], producers)
+    if (factor is None or scale is None or len(source.input) < 3 or not source.input[2]
+            or not float(factor) > 0 or len(users) != 1 or users[0].op_type != "QuantizeLinear"):
+        return False
+    readers = consumers.get(users[0].output[0], [])
+    if not readers or any(reader.op_type != "DequantizeLinear" for reader in readers):
+        return False
+    value = float(scale) / float(factor) if node.op_type == "Div" else float(scale) * float(factor)
+    name = f"{node.output[0]}_folded_scale"
+    model.graph.initializer.append(numpy_helper.from_array(np.array(value, np.float32), name))
+    for reader in readers:
+        reader.input[0], reader.input[1], reader.input[2] = (source.input[0], name,
+                                                             source.input[2])
+    return True
 
 
 def _method(method: str):
