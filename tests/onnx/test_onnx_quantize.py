@@ -78,6 +78,9 @@ def test_int8_model_is_standard_qdq_close_to_float(models):
     for node in proto.graph.node:
         if node.op_type == "Pad" and node.name.startswith("/corr/"):
             assert producers[node.input[0]].op_type != "DequantizeLinear", node.name
+    # its division by the channel count is folded into the scale its readers dequantise with
+    assert not any(node.op_type == "Div" and node.name.startswith("/corr/")
+                   for node in proto.graph.node)
     rng = np.random.default_rng(0)
     left = cv2.resize(rng.integers(0, 256, (30, 40, 3), dtype=np.uint8), (120, 90))
     right = np.ascontiguousarray(np.roll(left, -3, axis=1))
