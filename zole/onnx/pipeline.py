@@ -5,10 +5,10 @@
 deploy net and ``zole.inference._deploy`` compute (blob names of the new nodes in brackets)::
 
     left, right          uint8 N x H x W x 3 (BGR, NHWC: what cv2.imread gives)
-    Cast, Mul 1/255      float N x H x W x 3
+    Transpose            uint8 N x 3 x H x W                            [deploy/left_nchw]
+    Cast, Mul 1/255      float N x 3 x H x W
     Sub mean             x 1/255 - mean: left mean[0] (Eltwise coeff 1/255, img0s_aug blob 2),
                          right mean[1] (img1s_aug blob 2)
-    Transpose            float N x 3 x H x W                            [deploy/left_nchw]
     adapted (aH, aW)     ceil(H / 64) 64, ceil(W / 64) 64 from Shape   [deploy/adapted_size]
     Resize               -> img0, img1: N x 3 x aH x aW                 (the network's inputs)
     network              -> predict_flow1: N x 1 x aH/2 x aW/2, negative disparity
@@ -23,11 +23,11 @@ that shrinks (the triangle of width in/out there, plain bilinear on an axis that
 ``exclude_outside`` drops and renormalises the taps beyond the border as PyTorch does. The
 input resize only ever enlarges; the output resize shrinks for images under 32 px.
 
-Each view's mean is subtracted in NHWC, from its 3-vector tiled along a row (1 x 1 x W x 3,
-``deploy/left_mean_row``, ``deploy/right_mean_row``): onnxruntime broadcasts that over H in
-long contiguous runs, while a 1 x 3 x 1 x 1 (or 3-element) operand costs one small loop per
-pixel, and onnxruntime moves the subtraction to NHWC by itself when the convolutions run in
-int8 (NHWC kernels): 4.5 ms instead of 20 ms for a 768 x 768 image, same values.
+The layout changes on the uint8 image, a quarter of the bytes of the float one, and the mean
+(1 x 3 x 1 x 1 per view) is then subtracted over each channel's contiguous H x W run: the same
+values as the earlier order (Cast, Mul, Sub of a mean row in NHWC, then the Transpose), with
+2.15 against 2.52 ms per 768 x 768 view and 4.57 against 6.69 ms per 1024 x 1024 one
+(onnxruntime, 1 thread, docs/int8.md).
 """
 from __future__ import annotations
 
@@ -93,20 +93,14 @@ def _deploy_nodes(pre: _Nodes, post: _Nodes) -> None:
     out_size = pre.add("Concat", [batch, one, size], "output_size", axis=0)
 
     scale = pre.constant("input_scale", np.array(INPUT_SCALE, dtype=np.float32))
-    pixel_shape = pre.constant("pixel_shape", _ints(1, 1, 1, 3))
-    row_repeats = pre.add("Concat", [one, one, pre.add("Slice", [shape, two, three],
-                                                       "input_width"), one],
-                          "row_repeats", axis=0)
     rows = (zero, one, two)
     for row, (view, blob) in enumerate(zip(DEPLOY_INPUTS, RAW_INPUTS)):
         view_mean = pre.add("Slice", [MEAN_INITIALIZER, rows[row], rows[row + 1]],
                             f"{view}_mean")                                # 1 x 3 x 1 x 1
-        mean_pixel = pre.add("Reshape", [view_mean, pixel_shape], f"{view}_mean_pixel")
-        mean_row = pre.add("Tile", [mean_pixel, row_repeats], f"{view}_mean_row")  # 1x1xWx3
-        image = pre.add("Cast", [view], f"{view}_float", to=TensorProto.FLOAT)
+        image = pre.add("Transpose", [view], f"{view}_nchw", perm=[0, 3, 1, 2])  # uint8
+        image = pre.add("Cast", [image], f"{view}_float", to=TensorProto.FLOAT)
         image = pre.add("Mul", [image, scale], f"{view}_scaled")
-        image = pre.add("Sub", [image, mean_row], f"{view}_nomean")
-        image = pre.add("Transpose", [image], f"{view}_nchw", perm=[0, 3, 1, 2])
+        image = pre.add("Sub", [image, view_mean], f"{view}_nomean")
         pre.add("Resize", [image, "", "", net_size], blob, **RESIZE_ATTRIBUTES)
 
     flow = post.add("Resize", [RAW_OUTPUT, "", "", out_size], "flow_resized",
