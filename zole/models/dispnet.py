@@ -282,6 +282,11 @@ def _msra_(weight: torch.Tensor) -> None:
     nn.init.normal_(weight, 0.0, math.sqrt(2.0 / fan_in))
 
 
+def _activated(entry: LayerSpec, y: torch.Tensor) -> torch.Tensor:
+    """A layer's output after its leaky ReLU, if it has one (in place: the output is new)."""
+    return F.leaky_relu(y, LEAKY_SLOPE, inplace=True) if entry.leaky_relu else y
+
+
 class _DispNet(nn.Module):
     """The table-driven network shared by DispNetC and DispNetS (see the module docstring)."""
 
@@ -424,8 +429,7 @@ class _DispNet(nn.Module):
             # output back into the views would force it back to NCHW first. Per view the float32
             # export of the shipped width runs 6-9% faster, width 1.0 1-3% (docs/int8.md).
             for top, view in zip(entry.tops, views):
-                y = module(blobs[view])
-                blobs[top] = F.leaky_relu(y, LEAKY_SLOPE) if entry.leaky_relu else y
+                blobs[top] = _activated(entry, module(blobs[view]))
             return
         if shared and views in stacks:
             x = stacks[views]
@@ -435,9 +439,7 @@ class _DispNet(nn.Module):
             x = inputs[0] if len(inputs) == 1 else torch.cat(inputs, 0)
         if self.channels_last_on_cpu and x.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)  # no-op once NHWC
-        y = module(x)
-        if entry.leaky_relu:
-            y = F.leaky_relu(y, LEAKY_SLOPE, inplace=True)
+        y = _activated(entry, module(x))
         if len(entry.tops) == 1:
             blobs[entry.tops[0]] = y
             return

@@ -52,7 +52,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 __all__ = ["NCHWC_BLOCK", "SYMMETRIC_INPUT_ALIGNMENT", "SYMMETRIC_OUTPUT_CHANNELS",
-           "align_symmetric_int8_convs", "drop_dead_nodes", "optimize_for_cpu",
+           "align_symmetric_int8_convs", "consumers_of", "drop_dead_nodes", "optimize_for_cpu",
            "pad_inputs_to_blocks", "space_to_depth_stems",
            "space_to_depth_weight", "space_to_depth_weight_inverse", "split_thin_concat_inputs",
            "subpixel_deconvolutions", "subpixel_weight", "subpixel_weight_inverse",
@@ -178,6 +178,15 @@ def unfold_weights(arrays: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
     return found
 
 
+def consumers_of(model: onnx.ModelProto) -> Dict[str, List[onnx.NodeProto]]:
+    """The nodes that read each tensor of the graph, in graph order."""
+    found: Dict[str, List[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            found.setdefault(name, []).append(node)
+    return found
+
+
 def _attributes(node: onnx.NodeProto) -> Dict[str, object]:
     return {attr.name: helper.get_attribute_value(attr) for attr in node.attribute}
 
@@ -191,6 +200,7 @@ class _Rewriter:
         self.weights = {tensor.name: numpy_helper.to_array(tensor)
                         for tensor in model.graph.initializer}
         self.producers = {output: node for node in model.graph.node for output in node.output}
+        self.consumers = consumers_of(model)
         self.nodes: List[onnx.NodeProto] = []
         self.prefix = ""
 
@@ -251,6 +261,12 @@ class _Rewriter:
             yield node, weight
 
 
+def _channel_concat(rewriter: _Rewriter, parts: List[str], name: str) -> str:
+    """The channel Concat of ``parts``, or the one part itself (a Concat of one input would
+    only copy it)."""
+    return parts[0] if len(parts) == 1 else rewriter.node("Concat", parts, name, axis=1)
+
+
 def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK,
                              fold: bool = False) -> int:
     """Rewrite in place (see the module docstring); returns the number of Convs rewritten."""
@@ -276,10 +292,8 @@ def split_thin_concat_inputs(model: onnx.ModelProto, block: int = NCHWC_BLOCK,
             continue
         rewriter.prefix = node.name + "/blocked/"
         attributes = _attributes(node)
-        wide = (parts[0] if keep == 1  # a Concat of one input would only copy it
-                else rewriter.node("Concat", parts[:keep], "wide_input", axis=1))
-        thin = (parts[keep] if len(parts) - keep == 1
-                else rewriter.node("Concat", parts[keep:], "thin_input", axis=1))
+        wide = _channel_concat(rewriter, parts[:keep], "wide_input")
+        thin = _channel_concat(rewriter, parts[keep:], "thin_input")
         if fold:
             key, total = node.input[1], int(weight.shape[1])
             wide_weight = rewriter.initializer(f"{key}{SLICE_SUFFIX}0_{leading}",
@@ -413,11 +427,11 @@ def _round_up(value: int, multiple: int) -> int:
     return -(-value // multiple) * multiple
 
 
-def _channel_pads(count: int) -> np.ndarray:
-    """Pad's pads of an N x C x H x W tensor: ``count`` zero channels after the C."""
+def _zero_channels(rewriter: _Rewriter, tensor: str, count: int, name: str) -> str:
+    """``tensor`` (N x C x H x W) read through a Pad of ``count`` zero channels after its C."""
     pads = np.zeros(8, np.int64)
     pads[5] = count
-    return pads
+    return rewriter.node("Pad", [tensor, rewriter.constant(name + "_pads", pads)], name)
 
 
 def pad_inputs_to_blocks(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> int:
@@ -435,11 +449,10 @@ def pad_inputs_to_blocks(model: onnx.ModelProto, block: int = NCHWC_BLOCK) -> in
             _conv_weight(rewriter, node) is not None
             and weight.shape[1] > block and weight.shape[1] % block != 0)):
         rewriter.prefix += "/blocks/"
-        pads = rewriter.constant("pads", _channel_pads(_round_up(int(weight.shape[1]), block)
-                                                       - int(weight.shape[1])))
+        extra = _round_up(int(weight.shape[1]), block) - int(weight.shape[1])
         inputs = list(node.input)
-        inputs[0] = rewriter.node("Pad", [node.input[0], pads], "input")
-        inputs[1] = rewriter.node("Pad", [node.input[1], pads], "weight")
+        inputs[0] = _zero_channels(rewriter, node.input[0], extra, "input")
+        inputs[1] = _zero_channels(rewriter, node.input[1], extra, "weight")
         rewriter.nodes.append(helper.make_node("Conv", inputs, list(node.output), name=node.name,
                                                **_attributes(node)))
         count += 1
@@ -468,11 +481,7 @@ def align_symmetric_int8_convs(model: onnx.ModelProto, float_nodes=()) -> Dict[s
     every range). Returns the tensors it adds (the Pads' and the crops' outputs), each with
     the tensor it is read from, whose range it has: ``{new tensor: its input}``."""
     rewriter = _Rewriter(model)
-    skip = set(float_nodes)
-    consumers: Dict[str, List[onnx.NodeProto]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
+    skip, consumers = set(float_nodes), rewriter.consumers
     outputs = {item.name for item in model.graph.output}
 
     def quantised_conv(node):
@@ -526,8 +535,8 @@ def align_symmetric_int8_convs(model: onnx.ModelProto, float_nodes=()) -> Dict[s
         if (node.name not in skip and c_in % SYMMETRIC_INPUT_ALIGNMENT
                 and c_out >= SYMMETRIC_OUTPUT_CHANNELS):
             c_in = _round_up(c_in, SYMMETRIC_INPUT_ALIGNMENT)
-            pads = rewriter.constant("pads", _channel_pads(c_in - shape[node.name][1]))
-            inputs[0] = rewriter.node("Pad", [node.input[0], pads], "input")
+            inputs[0] = _zero_channels(rewriter, node.input[0], c_in - shape[node.name][1],
+                                       "input")
             new_tensors[inputs[0]] = node.input[0]
         if (c_out, c_in) == tuple(weight.shape[:2]) and inputs == list(node.input):
             rewriter.nodes.append(node)

@@ -57,7 +57,7 @@ from zole.data import InMemoryCache, PhoneFolder, PhoneStereo
 from zole.data.factory import evaluation_data
 from zole.io import atomic_write
 from zole.onnx.export import DEFAULT_CALIBRATION_PAIRS, DEFAULT_FLOAT_LAYERS
-from zole.onnx.optimize import align_symmetric_int8_convs
+from zole.onnx.optimize import align_symmetric_int8_convs, consumers_of
 from zole.onnx.pipeline import DEPLOY_NODE_PREFIX
 from zole.onnx_runtime import (CALIBRATION_SIZE, DEPLOY_INPUTS, GRAPH_DEPLOY, META_GRAPH,
                                META_QUANTIZATION, RAW_OUTPUT, StereoSession)
@@ -229,14 +229,6 @@ def _check_deploy(path: Path, model: onnx.ModelProto) -> None:
                          f"({META_GRAPH} = {GRAPH_DEPLOY!r}), got {graph!r}; export without --raw")
 
 
-def _consumers(model: onnx.ModelProto) -> Dict[str, List[onnx.NodeProto]]:
-    found: Dict[str, List[onnx.NodeProto]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            found.setdefault(name, []).append(node)
-    return found
-
-
 def integer_data_movement(model: onnx.ModelProto) -> Dict[str, int]:
     """Rewrite the quantised graph in place so that int8 tensors stay int8 where the
     quantiser leaves a float round trip onnxruntime does not remove by itself:
@@ -257,7 +249,7 @@ def integer_data_movement(model: onnx.ModelProto) -> Dict[str, int]:
     onnxruntime then drops the Q/DQ pairs around the Reshape, Slice and Transpose between them
     (its QDQ propagation). Returns how many nodes of each kind were rewritten."""
     producers = {out: node for node in model.graph.node for out in node.output}
-    consumers = _consumers(model)
+    consumers = consumers_of(model)
     dropped, counts = set(), {"Pad": 0, "Shape": 0, "Div": 0, "Mul": 0}
     for node in model.graph.node:
         source = producers.get(node.input[0]) if node.input else None
